@@ -1,0 +1,550 @@
+"""Recording of learning runs for the rerun viewer.
+
+One run is one rerun recording (application id ``"npgpe"``, recording id chosen by
+the caller so that a resumed run, which writes a second ``.rrd`` file with the same
+id, opens as the same recording).  Two timelines are used: ``step`` (sequence, the
+learner's step counter) and ``sim_time`` (duration, seconds of simulated time).
+
+Entity paths (``<r>`` is the trial index as given in ``trials``, ``<body>``,
+``<geom>`` and ``<joint>`` are MuJoCo names; unnamed elements become
+``body_<id>`` / ``geom_<id>``; ``/`` and spaces in names become ``_``)::
+
+    world/<geom>                              static shapes of geoms on the world body (floor)
+    trial/<r>/robot/<body>                    Transform3D per step: world pose of the body
+    trial/<r>/robot/<body>/<geom>             static Transform3D (geom pose in the body frame)
+                                              + static shape (Boxes3D, Capsules3D,
+                                              Cylinders3D, Ellipsoids3D or Mesh3D)
+    trial/<r>/joints/<joint>/angle            Scalars: joint angle
+    trial/<r>/joints/<joint>/command          Scalars: control command
+    trial/<r>/reward                          Scalars: immediate reward
+    trial/<r>/average_reward                  Scalars: running average reward
+    trial/<r>/controller/gain/<i>             Scalars: gain_i = ||w_i|| (row i of the mean w)
+    trial/<r>/controller/weight/<i>_<j>       Scalars: w_ij / gain_i
+    trial/<r>/theta/<k>                       Scalars: raw policy parameters theta_k
+    trial/<r>/exploration/<k>                 Scalars: exploration scale k
+
+The controller paths are those of Fig. 4 (centre/right) of Miyamae et al. (2010): the
+controller mean ``w`` (``m`` controls by ``n_state``) is split into a per-joint gain,
+the Euclidean norm of its row, and the unit-norm direction of that row.  A row that is
+exactly zero has gain 0 and weights 0.
+
+Geometry mapping (``geom_shapes``): box -> Boxes3D; capsule -> Capsules3D (rerun's
+capsule runs from the origin along +z, so it is shifted by -half_length); cylinder ->
+Cylinders3D; sphere/ellipsoid -> Ellipsoids3D; plane -> a thin Boxes3D whose top face
+is the plane (size 0, i.e. an infinite plane, becomes ``PLANE_HALF_EXTENT``); mesh ->
+Mesh3D from the compiled model's vertices and faces.  Height fields and SDF geoms are
+skipped.
+
+Why not the ``rerun-loader-mjcf`` package (1.0.1): it imports and runs against these
+rerun/mujoco versions, but it drops any plane without a texture (the floor of our
+models), logs capsules, cylinders and spheres as *temporal* data on the implicit
+``log_time`` timeline (so they are not static and would not be shown on ``step`` /
+``sim_time``), logs boxes as meshes, and records body transforms on a single timeline
+only.  The mapping here is small and covers the geom kinds the crawler uses.
+
+Writing: ``Recorder.log_step`` only copies the arrays into preallocated numpy buffers;
+every ``chunk_rows`` rows the buffers are written with one ``send_columns`` call per
+entity and the stream is flushed to the file, so a process killed after a flush leaves
+a file readable up to that flush.  A file closed with ``close()`` also carries the rrd
+footer.  The default blueprint (3D view beside time-series views) is written into the
+file with the data.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+try:  # mujoco is only needed when a model is given
+    import mujoco
+except ImportError:  # pragma: no cover
+    mujoco = None  # type: ignore[assignment]
+
+__all__ = [
+    "APPLICATION_ID",
+    "PLANE_HALF_EXTENT",
+    "Recorder",
+    "geom_shapes",
+    "controller_paths",
+    "viewer_command",
+    "screenshot",
+]
+
+APPLICATION_ID = "npgpe"
+PLANE_HALF_EXTENT = 20.0  # half extent (m) used for an infinite MuJoCo plane
+PLANE_THICKNESS = 0.01  # thickness (m) of the box that stands for a plane
+
+_GEOM_KINDS = {
+    0: "plane",
+    1: "hfield",
+    2: "sphere",
+    3: "capsule",
+    4: "ellipsoid",
+    5: "cylinder",
+    6: "box",
+    7: "mesh",
+    8: "sdf",
+}
+
+
+def _clean(name: str) -> str:
+    return str(name).replace("/", "_").replace(" ", "_")
+
+
+def _body_name(model: Any, body_id: int) -> str:
+    name = model.body(body_id).name
+    if body_id == 0:
+        return "world"
+    return _clean(name) if name else f"body_{body_id}"
+
+
+def _geom_name(model: Any, geom_id: int) -> str:
+    name = model.geom(geom_id).name
+    return _clean(name) if name else f"geom_{geom_id}"
+
+
+def geom_shapes(model: Any) -> list[dict]:
+    """Describe every geom of ``model`` as it is drawn in the recording.
+
+    Returns one dict per geom (in geom id order) with keys ``id``, ``name``, ``type``
+    (``"box"``, ``"capsule"``, ``"cylinder"``, ``"sphere"``, ``"ellipsoid"``,
+    ``"plane"``, ``"mesh"``, ``"hfield"``, ``"sdf"``), ``size`` (MuJoCo's 3 size
+    numbers), ``body`` (body name, ``"world"`` for body 0), ``body_id``, ``pos``
+    (3,) and ``quat`` (4, wxyz) - the geom pose in its body frame -, ``rgba`` (4,),
+    ``archetype`` (name of the rerun archetype used, or ``None`` if not drawn) and
+    ``params``: the keyword values given to that archetype (e.g. ``half_sizes``).
+    """
+    shapes: list[dict] = []
+    for g in range(model.ngeom):
+        kind = _GEOM_KINDS.get(int(model.geom_type[g]), "unknown")
+        size = np.array(model.geom_size[g], dtype=float)
+        mat = int(model.geom_matid[g])
+        rgba = np.array(model.mat_rgba[mat] if mat >= 0 else model.geom_rgba[g], dtype=float)
+        body_id = int(model.geom_bodyid[g])
+        archetype: str | None
+        params: dict[str, Any]
+        if kind == "box":
+            archetype, params = "Boxes3D", {"half_sizes": size.copy()}
+        elif kind == "plane":
+            hx = size[0] if size[0] > 0 else PLANE_HALF_EXTENT
+            hy = size[1] if size[1] > 0 else PLANE_HALF_EXTENT
+            t = PLANE_THICKNESS / 2
+            archetype, params = "Boxes3D", {
+                "half_sizes": np.array([hx, hy, t]),
+                "centers": np.array([0.0, 0.0, -t]),
+            }
+        elif kind == "capsule":
+            archetype, params = "Capsules3D", {
+                "radii": float(size[0]),
+                "lengths": float(2 * size[1]),
+                "translations": np.array([0.0, 0.0, -size[1]]),
+            }
+        elif kind == "cylinder":
+            archetype, params = "Cylinders3D", {
+                "radii": float(size[0]),
+                "lengths": float(2 * size[1]),
+            }
+        elif kind == "sphere":
+            archetype, params = "Ellipsoids3D", {"half_sizes": np.full(3, size[0])}
+        elif kind == "ellipsoid":
+            archetype, params = "Ellipsoids3D", {"half_sizes": size.copy()}
+        elif kind == "mesh":
+            mesh = int(model.geom_dataid[g])
+            va, vn = int(model.mesh_vertadr[mesh]), int(model.mesh_vertnum[mesh])
+            fa, fn = int(model.mesh_faceadr[mesh]), int(model.mesh_facenum[mesh])
+            archetype, params = "Mesh3D", {
+                "vertex_positions": np.array(model.mesh_vert[va : va + vn]),
+                "triangle_indices": np.array(model.mesh_face[fa : fa + fn]),
+            }
+        else:
+            archetype, params = None, {}
+        shapes.append(
+            {
+                "id": g,
+                "name": _geom_name(model, g),
+                "type": kind,
+                "size": size,
+                "body": _body_name(model, body_id),
+                "body_id": body_id,
+                "pos": np.array(model.geom_pos[g], dtype=float),
+                "quat": np.array(model.geom_quat[g], dtype=float),
+                "rgba": rgba,
+                "archetype": archetype,
+                "params": params,
+            }
+        )
+    return shapes
+
+
+def _shape_archetype(shape: dict) -> Any:
+    color = np.clip(np.round(shape["rgba"] * 255), 0, 255).astype(np.uint8)
+    p = shape["params"]
+    solid = rr.components.FillMode.Solid
+    arch = shape["archetype"]
+    if arch == "Boxes3D":
+        return rr.Boxes3D(
+            half_sizes=[p["half_sizes"]],
+            centers=[p.get("centers", np.zeros(3))],
+            colors=[color],
+            fill_mode=solid,
+        )
+    if arch == "Capsules3D":
+        return rr.Capsules3D(
+            lengths=[p["lengths"]],
+            radii=[p["radii"]],
+            translations=[p["translations"]],
+            colors=[color],
+            fill_mode=solid,
+        )
+    if arch == "Cylinders3D":
+        return rr.Cylinders3D(
+            lengths=[p["lengths"]], radii=[p["radii"]], colors=[color], fill_mode=solid
+        )
+    if arch == "Ellipsoids3D":
+        return rr.Ellipsoids3D(half_sizes=[p["half_sizes"]], colors=[color], fill_mode=solid)
+    if arch == "Mesh3D":
+        return rr.Mesh3D(
+            vertex_positions=p["vertex_positions"],
+            triangle_indices=p["triangle_indices"],
+            albedo_factor=color,
+        )
+    raise ValueError(f"no rerun shape for {shape['type']}")
+
+
+def _wxyz_to_xyzw(q: np.ndarray) -> np.ndarray:
+    return np.concatenate([q[..., 1:4], q[..., 0:1]], axis=-1)
+
+
+def controller_paths(mean_params: np.ndarray, param_shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Gains and normalised weights of controller means (paper Fig. 4, centre/right).
+
+    ``mean_params`` has shape ``(..., m*n)`` (row-major ``w``); returns ``gain`` of shape
+    ``(..., m)`` with ``gain_i = ||w_i||`` and ``weight`` of shape ``(..., m, n)`` with
+    ``weight_ij = w_ij / gain_i`` (0 where ``gain_i == 0``).
+    """
+    m, n = param_shape
+    w = np.asarray(mean_params, dtype=float).reshape(*np.shape(mean_params)[:-1], m, n)
+    gain = np.linalg.norm(w, axis=-1)
+    safe = np.where(gain > 0, gain, 1.0)
+    weight = np.where(gain[..., None] > 0, w / safe[..., None], 0.0)
+    return gain, weight
+
+
+class Recorder:
+    """Buffered rerun recording of one run (see the module docstring for entity paths).
+
+    Parameters
+    ----------
+    path:
+        ``.rrd`` file to write (its parent directory is created).
+    recording_id:
+        Stable rerun recording id; reuse it when resuming a run into a new file.
+    model:
+        MuJoCo model whose geoms are drawn, or ``None`` for tasks without 3D.
+    trials:
+        Trial indices recorded; the first axis of every ``log_step`` array follows
+        this list.
+    joint_names:
+        One name per joint column of ``joint_angles`` / ``commands``.
+    param_shape:
+        ``(m, n_state)``: shape of the controller weight matrix ``w``.
+    chunk_rows:
+        Rows buffered before they are written and the file is flushed.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        *,
+        recording_id: str,
+        model: Any | None,
+        trials: list[int],
+        joint_names: list[str],
+        param_shape: tuple[int, int],
+        chunk_rows: int = 1000,
+    ) -> None:
+        if chunk_rows < 1:
+            raise ValueError("chunk_rows must be >= 1")
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.recording_id = str(recording_id)
+        self.model = model
+        self.trials = [int(t) for t in trials]
+        self.joint_names = [_clean(j) for j in joint_names]
+        self.param_shape = (int(param_shape[0]), int(param_shape[1]))
+        self.chunk_rows = int(chunk_rows)
+        self._closed = False
+        self._n = 0  # rows in the buffers
+        self._buf: dict[str, np.ndarray] | None = None  # allocated at the first step
+        self.rows_written = 0
+
+        if model is not None:
+            self._bodies = [_body_name(model, b) for b in range(model.nbody)]
+            self._shapes = geom_shapes(model)
+        else:
+            self._bodies = []
+            self._shapes = []
+
+        self.rec = rr.RecordingStream(application_id=APPLICATION_ID, recording_id=self.recording_id)
+        self.rec.save(str(self.path), default_blueprint=self.blueprint())
+        self._log_static()
+        self.rec.flush()
+
+    # ------------------------------------------------------------------ static
+    def blueprint(self) -> rrb.Blueprint:
+        """The default layout: a 3D view (when there is a model) beside time series."""
+        ts = []
+        t_paths = [f"trial/{r}" for r in self.trials]
+
+        def view(name: str, sub: str) -> rrb.TimeSeriesView:
+            return rrb.TimeSeriesView(name=name, origin="/", contents=[f"+ /{t}/{sub}" for t in t_paths])
+
+        ts.append(view("joints", "joints/**"))
+        ts.append(
+            rrb.TimeSeriesView(
+                name="reward",
+                origin="/",
+                contents=[f"+ /{t}/reward" for t in t_paths] + [f"+ /{t}/average_reward" for t in t_paths],
+            )
+        )
+        ts.append(view("controller gain", "controller/gain/**"))
+        ts.append(view("controller weight", "controller/weight/**"))
+        ts.append(rrb.Tabs(view("theta", "theta/**"), view("exploration", "exploration/**")))
+        right = rrb.Vertical(*ts)
+        if self.model is not None:
+            view3d = rrb.Spatial3DView(
+                name="robot",
+                origin="/",
+                contents=["+ /world/**"] + [f"+ /{t}/robot/**" for t in t_paths],
+            )
+            root: Any = rrb.Horizontal(view3d, right, column_shares=[3, 2])
+        else:
+            root = right
+        return rrb.Blueprint(root, rrb.TimePanel(timeline="step"), collapse_panels=False)
+
+    def _log_static(self) -> None:
+        rec = self.rec
+        for s in self._shapes:
+            if s["archetype"] is None:
+                continue
+            if s["body_id"] == 0:
+                parents = ["world"]
+            else:
+                parents = [f"trial/{r}/robot/{s['body']}" for r in self.trials]
+            for parent in parents:
+                ent = f"{parent}/{s['name']}"
+                rec.log(
+                    ent,
+                    rr.Transform3D(translation=s["pos"], quaternion=_wxyz_to_xyzw(s["quat"])),
+                    static=True,
+                )
+                rec.log(ent, _shape_archetype(s), static=True)
+
+    # ------------------------------------------------------------------ steps
+    def _allocate(self, arrays: dict[str, np.ndarray | None]) -> None:
+        c = self.chunk_rows
+        self._buf = {"step": np.zeros(c, np.int64), "sim_time": np.zeros(c, np.float64)}
+        for k, a in arrays.items():
+            if a is not None:
+                self._buf[k] = np.zeros((c, *a.shape), np.float64)
+
+    def log_step(
+        self,
+        step: int,
+        sim_time: float,
+        *,
+        joint_angles,
+        commands,
+        reward,
+        average_reward,
+        mean_params,
+        theta,
+        exploration_scale,
+        body_pos=None,
+        body_quat=None,
+    ) -> None:
+        """Buffer one row for every recorded trial (first axis of each array = trial)."""
+        if self._closed:
+            raise RuntimeError("Recorder is closed")
+        R = len(self.trials)
+        arrays = {
+            "joint_angles": np.asarray(joint_angles, dtype=float).reshape(R, -1),
+            "commands": np.asarray(commands, dtype=float).reshape(R, -1),
+            "reward": np.asarray(reward, dtype=float).reshape(R),
+            "average_reward": np.asarray(average_reward, dtype=float).reshape(R),
+            "mean_params": np.asarray(mean_params, dtype=float).reshape(R, -1),
+            "theta": np.asarray(theta, dtype=float).reshape(R, -1),
+            "exploration_scale": np.asarray(exploration_scale, dtype=float).reshape(R, -1),
+            "body_pos": None
+            if body_pos is None or self.model is None
+            else np.asarray(body_pos, dtype=float).reshape(R, -1, 3),
+            "body_quat": None
+            if body_quat is None or self.model is None
+            else np.asarray(body_quat, dtype=float).reshape(R, -1, 4),
+        }
+        if self._buf is None:
+            m, n = self.param_shape
+            if arrays["mean_params"].shape[1] != m * n:
+                raise ValueError(f"mean_params has {arrays['mean_params'].shape[1]} columns, expected {m * n}")
+            J = len(self.joint_names)
+            for k in ("joint_angles", "commands"):
+                if arrays[k].shape[1] != J:
+                    raise ValueError(f"{k} has {arrays[k].shape[1]} columns, expected {J} joints")
+            self._allocate(arrays)
+        buf = self._buf
+        assert buf is not None
+        i = self._n
+        buf["step"][i] = step
+        buf["sim_time"][i] = sim_time
+        for k, a in arrays.items():
+            if a is not None:
+                b = buf.get(k)
+                if b is None:
+                    raise ValueError(f"{k} was not given at the first step")
+                b[i] = a
+        self._n = i + 1
+        if self._n >= self.chunk_rows:
+            self.flush()
+
+    def _write(self) -> None:
+        n = self._n
+        if n == 0 or self._buf is None:
+            return
+        buf = self._buf
+        rec = self.rec
+        idx = [
+            rr.TimeColumn("step", sequence=buf["step"][:n]),
+            rr.TimeColumn("sim_time", duration=buf["sim_time"][:n]),
+        ]
+
+        def scalar(path: str, values: np.ndarray) -> None:
+            rec.send_columns(path, indexes=idx, columns=rr.Scalars.columns(scalars=values))
+
+        gain, weight = controller_paths(buf["mean_params"][:n], self.param_shape)
+        m, nst = self.param_shape
+        for ti, r in enumerate(self.trials):
+            base = f"trial/{r}"
+            for j, jn in enumerate(self.joint_names):
+                scalar(f"{base}/joints/{jn}/angle", buf["joint_angles"][:n, ti, j])
+                scalar(f"{base}/joints/{jn}/command", buf["commands"][:n, ti, j])
+            scalar(f"{base}/reward", buf["reward"][:n, ti])
+            scalar(f"{base}/average_reward", buf["average_reward"][:n, ti])
+            for a in range(m):
+                scalar(f"{base}/controller/gain/{a}", gain[:, ti, a])
+                for b in range(nst):
+                    scalar(f"{base}/controller/weight/{a}_{b}", weight[:, ti, a, b])
+            for k in range(buf["theta"].shape[2]):
+                scalar(f"{base}/theta/{k}", buf["theta"][:n, ti, k])
+            for k in range(buf["exploration_scale"].shape[2]):
+                scalar(f"{base}/exploration/{k}", buf["exploration_scale"][:n, ti, k])
+            if "body_pos" in buf and "body_quat" in buf:
+                pos = buf["body_pos"][:n, ti]
+                quat = _wxyz_to_xyzw(buf["body_quat"][:n, ti])
+                for bi in range(1, min(len(self._bodies), pos.shape[1])):
+                    rec.send_columns(
+                        f"{base}/robot/{self._bodies[bi]}",
+                        indexes=idx,
+                        columns=rr.Transform3D.columns(translation=pos[:, bi], quaternion=quat[:, bi]),
+                    )
+        self.rows_written += n
+        self._n = 0
+
+    def flush(self) -> None:
+        """Write the buffered rows and flush the file."""
+        if self._closed:
+            return
+        self._write()
+        self.rec.flush()
+
+    def close(self) -> None:
+        """Write the remaining rows and close the file (writes the rrd footer)."""
+        if self._closed:
+            return
+        self.flush()
+        self.rec.disconnect()
+        self._closed = True
+
+    def __enter__(self) -> "Recorder":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+# ---------------------------------------------------------------------- replay
+def _rerun_binary() -> list[str]:
+    """Command prefix that runs the rerun viewer shipped with rerun-sdk."""
+    env = os.environ.get("RERUN_CLI_PATH")
+    if env and os.path.exists(env):
+        return [env]
+    try:
+        import rerun_cli  # shipped with rerun-sdk
+
+        exe = Path(rerun_cli.__file__).parent / ("rerun.exe" if sys.platform.startswith("win") else "rerun")
+        if exe.exists():
+            return [str(exe)]
+    except ImportError:  # pragma: no cover
+        pass
+    here = Path(sys.executable).parent
+    for cand in (here / "rerun", here / "rerun.exe"):
+        if cand.exists():
+            return [str(cand)]
+    found = shutil.which("rerun")
+    if found:
+        return [found]
+    return [sys.executable, "-m", "rerun"]
+
+
+def viewer_command(paths: Sequence[str | os.PathLike], web: bool = False) -> list[str]:
+    """Command line that opens ``paths`` in the rerun viewer.
+
+    Several files of one run (same recording id, e.g. a resumed run) open as one
+    recording.  With ``web=True`` the files are served to the web viewer instead.
+    """
+    cmd = _rerun_binary() + [str(p) for p in paths]
+    if web:
+        cmd.append("--web-viewer")
+    return cmd
+
+
+def screenshot(
+    paths: Sequence[str | os.PathLike],
+    png_path: str | os.PathLike,
+    *,
+    timeout: float = 120.0,
+    window_size: str = "1280x720",
+    renderer: str = "vulkan",
+) -> Path:
+    """Render ``paths`` headless with the rerun viewer and save a PNG.
+
+    Needs a Vulkan driver (on Debian/Ubuntu: ``apt-get install mesa-vulkan-drivers``,
+    which provides the lavapipe software renderer).  Raises ``RuntimeError`` if the
+    viewer fails or writes no image, ``subprocess.TimeoutExpired`` on timeout.
+    """
+    png = Path(png_path)
+    png.parent.mkdir(parents=True, exist_ok=True)
+    if png.exists():
+        png.unlink()
+    cmd = viewer_command(paths) + [
+        "--headless",
+        "--renderer",
+        renderer,
+        "--window-size",
+        window_size,
+        "--screenshot-to",
+        str(png),
+    ]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+    if proc.returncode != 0 or not png.exists() or png.stat().st_size == 0:
+        raise RuntimeError(
+            f"rerun screenshot failed (rc={proc.returncode}): {proc.stderr.strip()[-2000:]}"
+        )
+    return png
