@@ -68,7 +68,10 @@ def _setting(text: str) -> tuple[str, Any]:
     try:
         value = json.loads(raw)
     except json.JSONDecodeError:
-        value = raw
+        try:
+            value = float(raw)  # also takes inf and nan, to reject them below
+        except ValueError:
+            value = raw
     if isinstance(value, float) and not math.isfinite(value):
         raise argparse.ArgumentTypeError(f"{key} must be finite, got {raw!r}")
     return key, value

@@ -1,0 +1,151 @@
+"""The ``npgpe`` command line: bad input, determinism across workers, exact resume after kill -9."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from npgpe.cli import main
+
+CLI = [sys.executable, "-m", "npgpe.cli"]
+LEARNING_KEYS = ("final_average_reward", "final_average_reward_per_trial", "greedy_average_reward",
+                 "greedy_average_reward_per_trial", "final_mean_params", "diverged", "hparams")
+
+
+def _train(tmp_path: Path, name: str, *extra: str) -> Path:
+    out = tmp_path / name
+    code = main(["train", "--out", str(out), "--quiet", *extra])
+    assert code == 0
+    return out
+
+
+def _assert_same_run(a: Path, b: Path) -> None:
+    ra, rb = (json.loads((d / "result.json").read_text()) for d in (a, b))
+    for key in LEARNING_KEYS:
+        assert ra[key] == rb[key], key
+    with np.load(a / "curves.npz") as ca, np.load(b / "curves.npz") as cb:
+        assert ca.files == cb.files
+        for key in ca.files:
+            assert np.array_equal(ca[key], cb[key]), key
+
+
+BAD_INPUTS = [
+    (["--task", "walker", "--agent", "npgpe", "--steps", "10"], "walker"),
+    (["--task", "lqr", "--agent", "ppo", "--steps", "10"], "ppo"),
+    (["--task", "lqr", "--agent", "npgpe", "--steps", "0"], "0"),
+    (["--task", "lqr", "--agent", "npgpe", "--steps", "ten"], "ten"),
+    (["--task", "lqr", "--agent", "npgpe", "--steps", "10", "--trials", "-3"], "-3"),
+    (["--task", "lqr", "--agent", "npgpe", "--steps", "10", "--set", "alpha=NaN"], "alpha"),
+    (["--task", "lqr", "--agent", "npgpe", "--steps", "10", "--set", "alpha=-0.1"], "alpha"),
+    (["--task", "lqr", "--agent", "npgpe", "--steps", "10", "--set", "alpha=inf"], "alpha"),
+    (["--task", "lqr", "--agent", "npgpe", "--steps", "10", "--set", "beta=1.5"], "beta"),
+    (["--task", "lqr", "--agent", "npgpe", "--steps", "10", "--set", "no_such_key=1"], "no_such_key"),
+    (["--task", "lqr", "--agent", "npgpe", "--steps", "10", "--set", "alpha"], "KEY=VALUE"),
+    (["--task", "lqr", "--agent", "npgpe", "--steps", "10", "--trials", "2", "--record-trials", "5"], "5"),
+    (["--task", "crawler", "--agent", "npgpe", "--steps", "10", "--set", "model=/no/such/file.xml"], "file.xml"),
+]
+
+
+@pytest.mark.parametrize("argv,named", BAD_INPUTS, ids=[" ".join(a[-2:]) for a, _ in BAD_INPUTS])
+def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, argv, named):
+    out = tmp_path / "run"
+    assert main(["train", "--out", str(out), "--quiet", *argv]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and named in err and "Traceback" not in err
+    assert not out.exists()
+
+
+def test_malformed_model_file(tmp_path, capsys):
+    bad = tmp_path / "bad.xml"
+    bad.write_text("<mujoco><worldbody><geom type='nonsense'/></worldbody>")
+    assert main(["train", "--task", "crawler", "--agent", "npgpe", "--steps", "5", "--quiet",
+                 "--out", str(tmp_path / "run"), "--set", f"model={bad}"]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "bad.xml" in err
+
+
+def test_existing_run_is_not_touched(tmp_path, capsys):
+    out = _train(tmp_path, "run", "--task", "lqr", "--agent", "npgpe", "--steps", "50")
+    before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    assert main(["train", "--task", "lqr", "--agent", "vpg-u", "--steps", "50", "--quiet", "--out", str(out)]) == 2
+    assert main(["train", "--task", "lqr", "--agent", "npgpe", "--steps", "50", "--quiet", "--out", str(out),
+                 "--resume"]) == 2  # no checkpoint there
+    assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
+    assert "exists" in capsys.readouterr().err
+
+
+def test_unwritable_out(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("keep me")
+    assert main(["train", "--task", "lqr", "--agent", "npgpe", "--steps", "5", "--quiet",
+                 "--out", str(blocker / "sub")]) == 2
+    assert blocker.read_text() == "keep me"
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
+
+
+def test_replay_bad_paths(tmp_path, capsys):
+    assert main(["replay", str(tmp_path / "missing")]) == 2
+    text = tmp_path / "notes.txt"
+    text.write_text("x")
+    assert main(["replay", str(text)]) == 2
+    assert main(["replay", str(tmp_path)]) == 2  # a directory without recordings
+    assert len(capsys.readouterr().err.strip().splitlines()) == 3
+
+
+def test_no_traceback_from_a_real_process(tmp_path):
+    done = subprocess.run([*CLI, "train", "--task", "lqr", "--agent", "npgpe", "--steps", "10",
+                           "--set", "alpha=-1", "--out", str(tmp_path / "r")], capture_output=True, text=True)
+    assert done.returncode == 2 and "Traceback" not in done.stderr and "alpha" in done.stderr
+
+
+def test_result_fields_and_outputs(tmp_path):
+    out = _train(tmp_path, "run", "--task", "lqr", "--agent", "npgpe", "--steps", "400", "--trials", "3",
+                 "--workers", "1")
+    result = json.loads((out / "result.json").read_text())
+    for key in ("task", "agent", "steps", "trials", "seed", "final_average_reward",
+                "final_average_reward_per_trial", "greedy_average_reward", "final_mean_params",
+                "wall_seconds", "trial_steps_per_second", "diverged", "versions"):
+        assert key in result, key
+    assert set(result["versions"]) == {"mujoco", "dm_control", "rerun-sdk", "numpy", "npgpe"}
+    assert len(result["final_average_reward_per_trial"]) == 3
+    assert result["final_average_reward"] == pytest.approx(np.mean(result["final_average_reward_per_trial"]))
+    with np.load(out / "curves.npz") as curves:
+        assert curves["window_reward"].shape == (3, 100)
+        assert curves["param_path"].shape == (3, 100, 1)
+    assert (out / "learning_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    config = json.loads((out / "config.json").read_text())["config"]
+    assert config["agent"] == "npgpe" and config["steps"] == 400
+
+
+@pytest.mark.parametrize("task", ["lqr", "crawler"])
+def test_workers_give_identical_results(tmp_path, task):
+    args = ["--task", task, "--agent", "npgpe", "--steps", "300", "--trials", "3", "--seed", "7"]
+    one = _train(tmp_path, "w1", *args, "--workers", "1")
+    two = _train(tmp_path, "w2", *args, "--workers", "2")
+    _assert_same_run(one, two)
+
+
+def test_resume_after_kill_equals_uninterrupted_run(tmp_path):
+    args = ["train", "--task", "crawler", "--agent", "npgpe", "--steps", "3000", "--trials", "2", "--seed", "3",
+            "--workers", "1", "--checkpoint-every", "250", "--quiet"]
+    reference = _train(tmp_path, "reference", *args[1:])
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen([*CLI, *args, "--out", str(killed)])
+    checkpoint = killed / "checkpoints" / "chunk-0.npz"
+    deadline = time.monotonic() + 120
+    while not checkpoint.exists() and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    time.sleep(np.random.default_rng().uniform(0.0, 0.5))  # kill at a random later step
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert checkpoint.exists() and not (killed / "result.json").exists()
+    assert main([*args, "--out", str(killed), "--resume"]) == 0
+    _assert_same_run(reference, killed)
