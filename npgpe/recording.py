@@ -320,15 +320,27 @@ class Recorder:
         ts.append(rrb.Tabs(view("theta", "theta/**"), view("exploration", "exploration/**")))
         right = rrb.Vertical(*ts)
         if self.model is not None:
+            center = np.array(self.model.stat.center, dtype=float)
+            extent = max(float(self.model.stat.extent), 0.1)
             view3d = rrb.Spatial3DView(
                 name="robot",
                 origin="/",
                 contents=["+ /world/**"] + [f"+ /{t}/robot/**" for t in t_paths],
+                eye_controls=rrb.EyeControls3D(
+                    position=center + extent * np.array([0.6, -2.0, 0.9]),
+                    look_target=center,
+                    eye_up=[0.0, 0.0, 1.0],
+                ),
             )
             root: Any = rrb.Horizontal(view3d, right, column_shares=[3, 2])
         else:
             root = right
-        return rrb.Blueprint(root, rrb.TimePanel(timeline="step"), collapse_panels=False)
+        return rrb.Blueprint(
+            root,
+            rrb.BlueprintPanel(state="collapsed"),
+            rrb.SelectionPanel(state="collapsed"),
+            rrb.TimePanel(timeline="step"),
+        )
 
     def _log_static(self) -> None:
         rec = self.rec

@@ -1,0 +1,460 @@
+"""Tests of npgpe.recording on real .rrd files read back with rerun.chunk.RrdReader."""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import warnings
+from collections import defaultdict
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pyarrow as pa
+import pytest
+from rerun.chunk import RrdReader
+
+from npgpe.recording import (
+    Recorder,
+    controller_paths,
+    geom_shapes,
+    screenshot,
+    viewer_command,
+)
+
+REPO = Path(__file__).resolve().parents[1]
+CRAWLER_XML = REPO / "crawler_mjcf" / "crawler.xml"
+
+MINI_XML = """
+<mujoco model="mini_crawler">
+  <option timestep="0.01"/>
+  <worldbody>
+    <geom name="floor" type="plane" size="3 3 0.1" rgba="0.5 0.5 0.5 1"/>
+    <body name="torso" pos="0 0 0.12">
+      <joint name="rootx" type="slide" axis="1 0 0"/>
+      <joint name="rootz" type="slide" axis="0 0 1"/>
+      <joint name="rooty" type="hinge" axis="0 1 0"/>
+      <geom name="torso_box" type="box" size="0.15 0.08 0.04" rgba="0.8 0.3 0.2 1"/>
+      <body name="upper" pos="0.15 0 0.04">
+        <joint name="shoulder" type="hinge" axis="0 1 0" range="-90 90"/>
+        <geom name="upper_link" type="capsule" fromto="0 0 0 0.12 0 0" size="0.015"/>
+        <body name="lower" pos="0.12 0 0">
+          <joint name="elbow" type="hinge" axis="0 1 0" range="-120 120"/>
+          <geom name="lower_link" type="capsule" fromto="0 0 0 0.12 0 0" size="0.012"/>
+        </body>
+      </body>
+      <body name="wheel" pos="-0.12 0 -0.07">
+        <joint name="axle" type="hinge" axis="0 1 0"/>
+        <geom name="wheel_disc" type="cylinder" size="0.05 0.01" euler="90 0 0"/>
+        <geom name="wheel_hub" type="sphere" size="0.02"/>
+      </body>
+    </body>
+  </worldbody>
+  <actuator>
+    <motor name="m_shoulder" joint="shoulder" gear="1"/>
+    <motor name="m_elbow" joint="elbow" gear="1"/>
+  </actuator>
+</mujoco>
+"""
+
+ARCH_OF = {
+    "box": "Boxes3D",
+    "plane": "Boxes3D",
+    "capsule": "Capsules3D",
+    "cylinder": "Cylinders3D",
+    "sphere": "Ellipsoids3D",
+    "ellipsoid": "Ellipsoids3D",
+    "mesh": "Mesh3D",
+}
+
+
+@pytest.fixture(scope="module")
+def model() -> mujoco.MjModel:
+    return mujoco.MjModel.from_xml_string(MINI_XML)
+
+
+# ---------------------------------------------------------------- helpers
+def chunk_columns(chunk) -> dict[str, list]:
+    """Columns of a chunk as Python lists; time columns as integer nanoseconds."""
+    batch = chunk.to_record_batch()
+    cols = {}
+    for name, col in zip(batch.schema.names, batch.columns):
+        if pa.types.is_duration(col.type) or pa.types.is_timestamp(col.type):
+            col = col.cast(pa.int64())
+        cols[name] = col.to_pylist()
+    return cols
+
+
+def read_rrd(path: Path) -> tuple[dict, dict]:
+    """(static, temporal): entity -> merged columns.  temporal values are row lists
+    sorted by step, plus the list of chunk sizes under key '_chunks'."""
+    static: dict[str, dict] = defaultdict(dict)
+    temporal: dict[str, dict] = defaultdict(lambda: defaultdict(list))
+    for chunk in RrdReader(path).stream():
+        ent = chunk.entity_path
+        cols = chunk_columns(chunk)
+        cols.pop("rerun.controls.RowId", None)
+        if chunk.is_static:
+            static[ent].update(cols)
+        else:
+            temporal[ent]["_chunks"].append(chunk.num_rows)
+            for k, v in cols.items():
+                temporal[ent][k].extend(v)
+    for ent, cols in temporal.items():
+        order = np.argsort(cols["step"], kind="stable")
+        for k in list(cols):
+            if k != "_chunks":
+                cols[k] = [cols[k][i] for i in order]
+    return dict(static), {k: dict(v) for k, v in temporal.items()}
+
+
+def scalars(cols: dict) -> np.ndarray:
+    return np.array([row[0] for row in cols["Scalars:scalars"]])
+
+
+def fake_run(rec: Recorder, model, n_steps: int, R: int, seed: int = 0) -> dict:
+    """Drive a real simulation and log n_steps rows; returns what was logged."""
+    rng = np.random.default_rng(seed)
+    m, n = rec.param_shape
+    J = len(rec.joint_names)
+    datas = [mujoco.MjData(model) for _ in range(R)] if model is not None else None
+    logged = defaultdict(list)
+    t = 0.0
+    for s in range(n_steps):
+        w = rng.normal(size=(R, m * n))
+        if s == 3:
+            w[0, :n] = 0.0  # a zero row: gain 0, weights 0
+        ctrl = rng.uniform(-1, 1, size=(R, J))
+        row = dict(
+            joint_angles=rng.normal(size=(R, J)),
+            commands=ctrl,
+            reward=rng.normal(size=R),
+            average_reward=rng.normal(size=R),
+            mean_params=w,
+            theta=rng.normal(size=(R, m * n)),
+            exploration_scale=rng.uniform(0.1, 1.0, size=(R, m * n)),
+        )
+        if datas is not None:
+            for r, d in enumerate(datas):
+                d.ctrl[:] = ctrl[r, : model.nu]
+                mujoco.mj_step(model, d)
+            t = datas[0].time
+            row["body_pos"] = np.stack([d.xpos.copy() for d in datas])
+            row["body_quat"] = np.stack([d.xquat.copy() for d in datas])
+        else:
+            t += 0.01
+        rec.log_step(10 * s, t, **row)
+        for k, v in row.items():
+            logged[k].append(np.array(v))
+        logged["sim_time"].append(t)
+    return {k: np.array(v) for k, v in logged.items()}
+
+
+def expected_entities(trials, joints, m, n, d, k, bodies=()) -> set[str]:
+    out = set()
+    for r in trials:
+        b = f"/trial/{r}"
+        for j in joints:
+            out |= {f"{b}/joints/{j}/angle", f"{b}/joints/{j}/command"}
+        out |= {f"{b}/reward", f"{b}/average_reward"}
+        out |= {f"{b}/controller/gain/{i}" for i in range(m)}
+        out |= {f"{b}/controller/weight/{i}_{j}" for i in range(m) for j in range(n)}
+        out |= {f"{b}/theta/{i}" for i in range(d)}
+        out |= {f"{b}/exploration/{i}" for i in range(k)}
+        out |= {f"{b}/robot/{body}" for body in bodies}
+    return out
+
+
+# ---------------------------------------------------------------- tests
+def test_entities_and_row_counts(tmp_path, model):
+    path = tmp_path / "run.rrd"
+    trials = [0, 3]
+    with Recorder(
+        path,
+        recording_id="run-rows",
+        model=model,
+        trials=trials,
+        joint_names=["shoulder", "elbow"],
+        param_shape=(2, 3),
+        chunk_rows=40,
+    ) as rec:
+        logged = fake_run(rec, model, 100, R=2)
+    static, temporal = read_rrd(path)
+    bodies = ["torso", "upper", "lower", "wheel"]
+    assert set(temporal) == expected_entities(trials, ["shoulder", "elbow"], 2, 3, 6, 6, bodies)
+    for ent, cols in temporal.items():
+        assert sorted(cols["_chunks"]) == [20, 40, 40], ent  # 100 rows in chunks of <= 40
+        assert cols["step"] == list(range(0, 1000, 10)), ent
+        assert len(cols["sim_time"]) == 100
+    # values land on the right entity / trial
+    np.testing.assert_allclose(scalars(temporal["/trial/3/reward"]), logged["reward"][:, 1])
+    np.testing.assert_allclose(
+        scalars(temporal["/trial/0/joints/elbow/command"]), logged["commands"][:, 0, 1]
+    )
+    np.testing.assert_allclose(scalars(temporal["/trial/3/theta/5"]), logged["theta"][:, 1, 5])
+    np.testing.assert_allclose(
+        scalars(temporal["/trial/0/exploration/2"]), logged["exploration_scale"][:, 0, 2]
+    )
+    # body transforms: world pose, quaternion converted from wxyz to xyzw
+    tr = temporal["/trial/3/robot/lower"]
+    lower = model.body("lower").id
+    np.testing.assert_allclose(
+        np.array([row[0] for row in tr["Transform3D:translation"]]),
+        logged["body_pos"][:, 1, lower],
+        atol=1e-6,
+    )
+    q = logged["body_quat"][:, 1, lower]
+    np.testing.assert_allclose(
+        np.array([row[0] for row in tr["Transform3D:quaternion"]]), q[:, [1, 2, 3, 0]], atol=1e-6
+    )
+    # sim_time is a duration timeline in seconds
+    sim_ns = np.array(temporal["/trial/0/reward"]["sim_time"], dtype=np.int64)
+    np.testing.assert_allclose(sim_ns * 1e-9, logged["sim_time"], atol=1e-8)
+
+
+def test_recording_and_application_id(tmp_path, model):
+    path = tmp_path / "ids.rrd"
+    with Recorder(path, recording_id="my-run-7", model=None, trials=[0], joint_names=["s"], param_shape=(1, 1)):
+        pass
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a closed file has its footer: no legacy-format warning
+        reader = RrdReader(path)
+        recs = reader.recordings()
+        assert len(reader.store()) > 0
+    assert [(r.application_id, r.recording_id) for r in recs] == [("npgpe", "my-run-7")]
+
+
+def test_blueprint_embedded(tmp_path, model):
+    path = tmp_path / "bp.rrd"
+    with Recorder(
+        path, recording_id="bp", model=model, trials=[0], joint_names=["shoulder", "elbow"], param_shape=(2, 3)
+    ) as rec:
+        fake_run(rec, model, 5, R=1)
+    reader = RrdReader(path)
+    bps = reader.blueprints()
+    assert len(bps) == 1 and bps[0].application_id == "npgpe"
+    classes, names = [], []
+    for chunk in reader.stream(store=bps[0]):
+        cols = chunk_columns(chunk)
+        classes += cols.get("ViewBlueprint:class_identifier", [])
+        names += cols.get("ViewBlueprint:display_name", [])
+    flat = [c[0] if isinstance(c, list) else c for c in classes]
+    assert flat.count("3D") == 1
+    assert flat.count("TimeSeries") >= 5
+    flat_names = {n[0] if isinstance(n, list) else n for n in names}
+    assert {"robot", "joints", "reward", "controller gain", "controller weight"} <= flat_names
+
+
+def test_blueprint_without_model_has_no_3d_view(tmp_path):
+    path = tmp_path / "lqr.rrd"
+    with Recorder(path, recording_id="lqr", model=None, trials=[0, 1], joint_names=["s"], param_shape=(1, 1)) as rec:
+        fake_run(rec, None, 7, R=2)
+    reader = RrdReader(path)
+    classes = []
+    for chunk in reader.stream(store=reader.blueprints()[0]):
+        classes += chunk_columns(chunk).get("ViewBlueprint:class_identifier", [])
+    classes = [c[0] if isinstance(c, list) else c for c in classes]
+    assert "3D" not in classes and "TimeSeries" in classes
+    static, temporal = read_rrd(path)
+    assert set(temporal) == expected_entities([0, 1], ["s"], 1, 1, 1, 1)
+    assert not any("/robot" in e or e.startswith("/world") for e in list(static) + list(temporal))
+    assert all(sum(c["_chunks"]) == 7 for c in temporal.values())
+
+
+def check_shapes(path: Path, model, trials) -> None:
+    static, _ = read_rrd(path)
+    shapes = geom_shapes(model)
+    assert len(shapes) == model.ngeom
+    drawn = [s for s in shapes if s["archetype"] is not None]
+    shape_ents = {
+        e: cols
+        for e, cols in static.items()
+        if any(k.split(":")[0] in ("Boxes3D", "Capsules3D", "Cylinders3D", "Ellipsoids3D", "Mesh3D") for k in cols)
+    }
+    n_world = sum(1 for s in drawn if s["body_id"] == 0)
+    assert len(shape_ents) == n_world + (len(drawn) - n_world) * len(trials)
+    for s in drawn:
+        assert s["archetype"] == ARCH_OF[s["type"]]
+        parents = ["/world"] if s["body_id"] == 0 else [f"/trial/{r}/robot/{s['body']}" for r in trials]
+        for parent in parents:
+            cols = shape_ents[f"{parent}/{s['name']}"]
+            arch = s["archetype"]
+            assert not [k for k in cols if ":" in k and k.split(":")[0] not in (arch, "Transform3D")]
+            size = model.geom_size[s["id"]]
+            if s["type"] == "box":
+                np.testing.assert_allclose(cols["Boxes3D:half_sizes"][0][0], size, rtol=1e-6)
+            elif s["type"] == "plane":
+                hs = cols["Boxes3D:half_sizes"][0][0]
+                np.testing.assert_allclose(hs[:2], [size[0] or 20.0, size[1] or 20.0], rtol=1e-6)
+                assert hs[2] < 0.05  # thin
+                assert math.isclose(cols["Boxes3D:centers"][0][0][2], -hs[2], rel_tol=1e-6)
+            elif s["type"] == "capsule":
+                assert math.isclose(cols["Capsules3D:radii"][0][0], size[0], rel_tol=1e-6)
+                assert math.isclose(cols["Capsules3D:lengths"][0][0], 2 * size[1], rel_tol=1e-6)
+            elif s["type"] == "cylinder":
+                assert math.isclose(cols["Cylinders3D:radii"][0][0], size[0], rel_tol=1e-6)
+                assert math.isclose(cols["Cylinders3D:lengths"][0][0], 2 * size[1], rel_tol=1e-6)
+            elif s["type"] == "sphere":
+                np.testing.assert_allclose(cols["Ellipsoids3D:half_sizes"][0][0], [size[0]] * 3, rtol=1e-6)
+            elif s["type"] == "ellipsoid":
+                np.testing.assert_allclose(cols["Ellipsoids3D:half_sizes"][0][0], size, rtol=1e-6)
+            # local pose of the geom in its body frame (quaternion xyzw)
+            np.testing.assert_allclose(cols["Transform3D:translation"][0][0], model.geom_pos[s["id"]], atol=1e-6)
+            np.testing.assert_allclose(
+                cols["Transform3D:quaternion"][0][0], model.geom_quat[s["id"]][[1, 2, 3, 0]], atol=1e-6
+            )
+
+
+def test_shapes_match_model_geoms(tmp_path, model):
+    shapes = geom_shapes(model)
+    assert [s["type"] for s in shapes] == ["plane", "box", "capsule", "capsule", "cylinder", "sphere"]
+    assert [s["body"] for s in shapes] == ["world", "torso", "upper", "lower", "wheel", "wheel"]
+    path = tmp_path / "shapes.rrd"
+    with Recorder(
+        path, recording_id="shapes", model=model, trials=[0, 2], joint_names=["shoulder", "elbow"], param_shape=(2, 3)
+    ):
+        pass
+    check_shapes(path, model, [0, 2])
+
+
+@pytest.mark.skipif(not CRAWLER_XML.exists(), reason="crawler_mjcf/crawler.xml not written yet")
+def test_shapes_match_crawler_model(tmp_path):
+    crawler = mujoco.MjModel.from_xml_path(str(CRAWLER_XML))
+    path = tmp_path / "crawler.rrd"
+    joints = [crawler.joint(i).name or f"joint_{i}" for i in range(crawler.njnt)]
+    with Recorder(path, recording_id="crawler", model=crawler, trials=[0], joint_names=joints, param_shape=(1, 1)):
+        pass
+    check_shapes(path, crawler, [0])
+
+
+def test_gain_and_weight_values(tmp_path, model):
+    path = tmp_path / "gains.rrd"
+    m, n = 2, 3
+    with Recorder(
+        path, recording_id="g", model=None, trials=[5], joint_names=["a", "b"], param_shape=(m, n), chunk_rows=7
+    ) as rec:
+        logged = fake_run(rec, None, 20, R=1)
+    _, temporal = read_rrd(path)
+    w = logged["mean_params"][:, 0, :]  # (steps, m*n) row-major w
+    for i in range(m):
+        gain = [math.sqrt(sum(w[s, i * n + j] ** 2 for j in range(n))) for s in range(len(w))]
+        np.testing.assert_allclose(scalars(temporal[f"/trial/5/controller/gain/{i}"]), gain, rtol=1e-12)
+        for j in range(n):
+            ref = [w[s, i * n + j] / gain[s] if gain[s] > 0 else 0.0 for s in range(len(w))]
+            got = scalars(temporal[f"/trial/5/controller/weight/{i}_{j}"])
+            np.testing.assert_allclose(got, ref, rtol=1e-12)
+    assert scalars(temporal["/trial/5/controller/gain/0"])[3] == 0.0  # the zero row
+    g, wt = controller_paths(w, (m, n))
+    np.testing.assert_allclose(np.linalg.norm(wt[g > 0], axis=-1), 1.0)
+
+
+KILL_SCRIPT = textwrap.dedent(
+    """
+    import sys, time
+    import numpy as np
+    import mujoco
+    from npgpe.recording import Recorder
+    xml, path = sys.argv[1], sys.argv[2]
+    model = mujoco.MjModel.from_xml_string(open(xml).read())
+    data = mujoco.MjData(model)
+    rec = Recorder(path, recording_id="killed", model=model, trials=[0],
+                   joint_names=["shoulder", "elbow"], param_shape=(2, 3), chunk_rows=50)
+    for s in range(120):   # flushes after rows 50 and 100; rows 100..119 stay buffered
+        mujoco.mj_step(model, data)
+        rec.log_step(s, data.time, joint_angles=np.zeros((1, 2)), commands=np.zeros((1, 2)),
+                     reward=[float(s)], average_reward=[0.0], mean_params=np.ones((1, 6)),
+                     theta=np.ones((1, 6)), exploration_scale=np.ones((1, 6)),
+                     body_pos=data.xpos[None], body_quat=data.xquat[None])
+    print("ready", flush=True)
+    time.sleep(60)
+    """
+)
+
+
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")  # expected: the writer was killed
+def test_killed_process_leaves_readable_file(tmp_path):
+    xml = tmp_path / "mini.xml"
+    xml.write_text(MINI_XML)
+    path = tmp_path / "killed.rrd"
+    env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    proc = subprocess.Popen(
+        [sys.executable, "-c", KILL_SCRIPT, str(xml), str(path)],
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        line = proc.stdout.readline()
+        assert line.strip() == "ready", proc.stderr.read() if proc.poll() is not None else line
+        proc.send_signal(signal.SIGKILL)
+        assert proc.wait(timeout=30) == -signal.SIGKILL
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    static, temporal = read_rrd(path)
+    assert sum(temporal["/trial/0/reward"]["_chunks"]) == 100
+    np.testing.assert_array_equal(scalars(temporal["/trial/0/reward"]), np.arange(100.0))
+    assert sum(temporal["/trial/0/robot/torso"]["_chunks"]) == 100
+    assert "/world/floor" in static
+    assert len(RrdReader(path).blueprints()) == 1
+
+
+def test_resumed_run_two_files_one_recording(tmp_path, model):
+    a, b = tmp_path / "part1.rrd", tmp_path / "part2.rrd"
+    kw = dict(recording_id="resumed", model=model, trials=[0], joint_names=["shoulder", "elbow"], param_shape=(2, 3))
+    with Recorder(a, chunk_rows=16, **kw) as rec:
+        fake_run(rec, model, 30, R=1)
+    with Recorder(b, chunk_rows=16, **kw) as rec:
+        for s in range(30, 45):
+            rec.log_step(10 * s, 0.01 * s, joint_angles=np.zeros((1, 2)), commands=np.zeros((1, 2)),
+                         reward=[1.0], average_reward=[1.0], mean_params=np.ones((1, 6)),
+                         theta=np.ones((1, 6)), exploration_scale=np.ones((1, 6)))
+    ids = {(r.application_id, r.recording_id) for p in (a, b) for r in RrdReader(p).recordings()}
+    assert ids == {("npgpe", "resumed")}
+    steps = []
+    for p in (a, b):
+        steps += read_rrd(p)[1]["/trial/0/reward"]["step"]
+    assert steps == list(range(0, 450, 10))
+    cmd = viewer_command([a, b])
+    assert cmd[-2:] == [str(a), str(b)]
+    assert viewer_command([a], web=True)[-1] == "--web-viewer"
+
+
+def test_viewer_binary_runs():
+    cmd = viewer_command([])
+    out = subprocess.run(cmd + ["--version"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and "0.41" in out.stdout + out.stderr
+
+
+def _vulkan_available() -> bool:
+    icd_dirs = ["/usr/share/vulkan/icd.d", "/etc/vulkan/icd.d", "/usr/local/share/vulkan/icd.d"]
+    has_icd = any(Path(d).is_dir() and any(Path(d).glob("*.json")) for d in icd_dirs)
+    has_loader = any(Path(p).exists() for p in ("/usr/lib/x86_64-linux-gnu/libvulkan.so.1", "/usr/lib/aarch64-linux-gnu/libvulkan.so.1", "/usr/lib/libvulkan.so.1"))
+    return has_icd and has_loader
+
+
+@pytest.mark.skipif(
+    not _vulkan_available(),
+    reason="no Vulkan driver: install one, e.g. `apt-get install -y mesa-vulkan-drivers` (lavapipe)",
+)
+def test_screenshot_is_not_blank(tmp_path, model):
+    from PIL import Image
+
+    a, b = tmp_path / "s1.rrd", tmp_path / "s2.rrd"
+    kw = dict(recording_id="shot", model=model, trials=[0], joint_names=["shoulder", "elbow"], param_shape=(2, 3))
+    with Recorder(a, chunk_rows=50, **kw) as rec:
+        fake_run(rec, model, 60, R=1)
+    with Recorder(b, chunk_rows=50, **kw) as rec:
+        fake_run(rec, model, 10, R=1, seed=1)
+    png = screenshot([a, b], tmp_path / "shot.png", timeout=120, window_size="800x450")
+    img = np.asarray(Image.open(png).convert("RGB"), dtype=float)
+    assert img.shape[0] >= 450 and img.shape[1] >= 800
+    assert img.std() > 10.0  # not a uniform image
+    assert len(np.unique(img.reshape(-1, 3)[::7], axis=0)) > 50
