@@ -458,3 +458,11 @@ def test_screenshot_is_not_blank(tmp_path, model):
     assert img.shape[0] >= 450 and img.shape[1] >= 800
     assert img.std() > 10.0  # not a uniform image
     assert len(np.unique(img.reshape(-1, 3)[::7], axis=0)) > 50
+    # the 3D view (left part of the default blueprint) shows the floor and the torso box
+    h, w, _ = img.shape
+    view = img[h // 10 : int(h * 0.9), : int(w * 0.55)]
+    r, g, b = view[..., 0], view[..., 1], view[..., 2]
+    torso = (r > 80) & (r > 2 * g) & (r > 3 * b)  # torso rgba 0.8 0.3 0.2, shaded
+    floor = (abs(r - g) < 6) & (abs(g - b) < 6) & (r > 90) & (r < 200)  # grey plane
+    assert torso.sum() > 500, torso.sum()
+    assert floor.mean() > 0.2, floor.mean()
