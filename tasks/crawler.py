@@ -1,0 +1,343 @@
+"""Crawler domain: Kimura's two-link arm crawling robot, task ``forward``.
+
+The agent sets the arm's servo targets once per control period (0.2 s); the
+reward is how far the torso moved forward (+x, metres) during that step. The
+task is continuing: no termination, discount 1.
+
+The observation, the action mapping and the reward are pure module-level
+functions of the physics state (:func:`joint_observation`,
+:func:`action_to_ctrl`, :func:`torso_x`, :func:`forward_reward`,
+:func:`reset_data`), batched over leading axes. The :class:`Forward` task uses
+them, and so can code that steps many ``mujoco.MjData`` itself::
+
+    model = load_model()
+    datas = [mujoco.MjData(model) for _ in range(k)]
+    for d in datas:
+        reset_data(model, d)
+    ctrl = action_to_ctrl(model, u)                 # u: (k, n_arm)
+    x0 = torso_x(np.stack([d.qpos for d in datas]))
+    for d, c in zip(datas, ctrl):
+        d.ctrl[:] = c
+        mujoco.mj_step(model, d, n_substeps(model))
+    qpos = np.stack([d.qpos for d in datas])
+    reward = forward_reward(x0, torso_x(qpos))
+    obs = joint_observation(model, qpos)
+
+This reproduces ``env.step`` bit for bit (see tests/test_crawler_task.py).
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+import numbers
+import os
+from pathlib import Path
+
+import mujoco as mj
+import numpy as np
+from dm_control import mujoco
+from dm_control.mujoco import wrapper
+from dm_control.rl import control
+from dm_control.suite import base
+from dm_env import specs
+
+from crawler_mjcf import MODEL_PATH
+
+#: Seconds one agent step holds the servo targets (see crawler_mjcf/README.md).
+CONTROL_PERIOD = 0.2
+#: Physics timestep of the default model (s).
+TIMESTEP = 0.01
+#: Physics steps per agent step for the default model: CONTROL_PERIOD / TIMESTEP.
+N_SUBSTEPS = 20
+#: Seconds the robot settles on the floor, servos at the home targets, before an episode.
+SETTLE_TIME = 1.0
+#: Name of the keyframe the episode starts from before settling.
+HOME_KEY = "home"
+#: Name of the arm's tip geom.
+TIP_GEOM = "tip"
+#: Name of the root slide-x joint; it must be the model's first joint (qpos[0]).
+ROOT_X_JOINT = "root_x"
+#: Name of the root pitch hinge (qpos[2]); positive = nose down.
+ROOT_PITCH_JOINT = "root_pitch"
+
+_ROOT_PITCH_QPOS = 2
+
+
+# --------------------------------------------------------------------------- model
+
+
+def _check_structure(model: mj.MjModel) -> None:
+    """Raises ValueError (message without the file name) if ``model`` is not a crawler."""
+    if model.njnt < 1 or model.joint(0).name != ROOT_X_JOINT or model.jnt_type[0] != mj.mjtJoint.mjJNT_SLIDE \
+            or model.jnt_qposadr[0] != 0 or not np.allclose(model.jnt_axis[0], (1.0, 0.0, 0.0)):
+        raise ValueError(f"its first joint must be the slide-x joint {ROOT_X_JOINT!r} at qpos[0]")
+    pitch = mj.mj_name2id(model, mj.mjtObj.mjOBJ_JOINT, ROOT_PITCH_JOINT)
+    if pitch < 0 or model.jnt_qposadr[pitch] != _ROOT_PITCH_QPOS or model.jnt_type[pitch] != mj.mjtJoint.mjJNT_HINGE:
+        raise ValueError(f"it needs the pitch hinge {ROOT_PITCH_JOINT!r} at qpos[{_ROOT_PITCH_QPOS}]")
+    if model.nu < 2:
+        raise ValueError(f"it needs at least 2 arm servos, has {model.nu} actuators")
+    for i in range(model.nu):
+        name = model.actuator(i).name or f"#{i}"
+        if model.actuator_trntype[i] != mj.mjtTrn.mjTRN_JOINT:
+            raise ValueError(f"actuator {name!r} does not drive a joint")
+        j = model.actuator_trnid[i, 0]
+        if model.jnt_type[j] != mj.mjtJoint.mjJNT_HINGE:
+            raise ValueError(f"actuator {name!r} drives a joint that is not a hinge")
+        lo, hi = model.actuator_ctrlrange[i]
+        if not model.actuator_ctrllimited[i] or not lo < hi:
+            raise ValueError(f"actuator {name!r} needs a ctrlrange with low < high")
+        lo, hi = model.jnt_range[j]
+        if not lo < hi:
+            raise ValueError(f"joint {model.joint(j).name!r} needs a range with low < high")
+    if len(set(model.actuator_trnid[:, 0].tolist())) != model.nu:
+        raise ValueError("two actuators drive the same joint")
+    if mj.mj_name2id(model, mj.mjtObj.mjOBJ_GEOM, TIP_GEOM) < 0:
+        raise ValueError(f"it has no geom named {TIP_GEOM!r}")
+    n_substeps(model)
+
+
+def load_model(model: str | os.PathLike | None = None) -> mj.MjModel:
+    """The compiled crawler model: the default file for None, else the MJCF file at ``model``.
+
+    Raises ValueError with a one-line message naming the file if it is missing,
+    malformed, or not a crawler model (root joints, arm servos, tip geom, a
+    timestep that divides the control period).
+    """
+    if model is None:
+        path = MODEL_PATH
+    elif isinstance(model, (str, os.PathLike)):
+        path = Path(model)
+    else:
+        raise ValueError(f"model must be None or a path to an MJCF file, got {type(model).__name__}")
+    if not path.exists():
+        raise ValueError(f"crawler model file '{path}' does not exist")
+    if not path.is_file():
+        raise ValueError(f"crawler model file '{path}' is not a file")
+    try:
+        compiled = mj.MjModel.from_xml_path(str(path))
+    except Exception as error:  # mujoco raises ValueError with a multi-line message
+        message = " ".join(str(error).split()) or type(error).__name__
+        raise ValueError(f"crawler model file '{path}' is malformed: {message}") from None
+    try:
+        _check_structure(compiled)
+    except ValueError as error:
+        raise ValueError(f"crawler model file '{path}' is not a crawler model: {error}") from None
+    return compiled
+
+
+def n_substeps(model: mj.MjModel) -> int:
+    """Physics steps per agent step: CONTROL_PERIOD / model timestep (must divide exactly)."""
+    ratio = CONTROL_PERIOD / float(model.opt.timestep)
+    n = int(round(ratio))
+    if n < 1 or abs(n - ratio) > 1e-9 * ratio:
+        raise ValueError(f"the timestep {model.opt.timestep} s does not divide the control period {CONTROL_PERIOD} s")
+    return n
+
+
+def arm_joint_ids(model: mj.MjModel) -> np.ndarray:
+    """Ids of the arm joints, in actuator order (shoulder first)."""
+    return np.asarray(model.actuator_trnid[:, 0], dtype=np.int64)
+
+
+def arm_qpos_addresses(model: mj.MjModel) -> np.ndarray:
+    """qpos addresses of the arm joints, in actuator order."""
+    return np.asarray(model.jnt_qposadr[arm_joint_ids(model)], dtype=np.int64)
+
+
+def n_arm(model: mj.MjModel) -> int:
+    """Number of arm joints = number of servos = action size."""
+    return int(model.nu)
+
+
+# ------------------------------------------------------------------ pure functions
+
+
+def joint_observation(model: mj.MjModel, qpos) -> np.ndarray:
+    """Arm joint angles normalised over their joint ranges, clipped to [0, 1].
+
+    qpos: (..., nq) -> (..., n_arm) float64.
+    """
+    qpos = np.asarray(qpos, dtype=np.float64)
+    if qpos.ndim < 1 or qpos.shape[-1] != model.nq:
+        raise ValueError(f"qpos must have shape (..., {model.nq}), got {qpos.shape}")
+    ids = arm_joint_ids(model)
+    lo, hi = model.jnt_range[ids, 0], model.jnt_range[ids, 1]
+    q = qpos[..., model.jnt_qposadr[ids]]
+    return np.clip((q - lo) / (hi - lo), 0.0, 1.0)
+
+
+def action_to_ctrl(model: mj.MjModel, u) -> np.ndarray:
+    """Servo targets for actions ``u``: each value in [0, 1] maps linearly onto its servo's ctrlrange.
+
+    u: (..., n_arm) -> ctrl (..., nu) float64. Finite values outside [0, 1] are
+    clipped; a wrong shape or a NaN/inf raises ValueError.
+    """
+    try:
+        u = np.asarray(u, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"action must be an array of numbers, got {u!r}") from None
+    if u.ndim < 1 or u.shape[-1] != model.nu:
+        raise ValueError(f"action must have shape (..., {model.nu}), got {u.shape}")
+    if not np.all(np.isfinite(u)):
+        raise ValueError("action contains non-finite values (NaN or inf)")
+    lo, hi = model.actuator_ctrlrange[:, 0], model.actuator_ctrlrange[:, 1]
+    return lo + np.clip(u, 0.0, 1.0) * (hi - lo)
+
+
+def torso_x(qpos) -> np.ndarray | float:
+    """Torso x (m, from its start frame): qpos[..., 0], (..., nq) -> (...)."""
+    qpos = np.asarray(qpos, dtype=np.float64)
+    return qpos[..., 0]
+
+
+def torso_pitch(qpos) -> np.ndarray | float:
+    """Torso pitch (rad, positive = nose down): qpos[..., 2], (..., nq) -> (...)."""
+    qpos = np.asarray(qpos, dtype=np.float64)
+    return qpos[..., _ROOT_PITCH_QPOS]
+
+
+def forward_reward(x_before, x_after) -> np.ndarray | float:
+    """Forward displacement x_after - x_before (m); negative when the torso moved back."""
+    return np.subtract(x_after, x_before)
+
+
+def home_ctrl(model: mj.MjModel) -> np.ndarray:
+    """Servo targets held while settling: the home keyframe's ctrl, else mid range."""
+    key = mj.mj_name2id(model, mj.mjtObj.mjOBJ_KEY, HOME_KEY)
+    if key >= 0:
+        return np.array(model.key_ctrl[key], dtype=np.float64)
+    return model.actuator_ctrlrange.mean(axis=1)
+
+
+def reset_data(model: mj.MjModel, data: mj.MjData) -> None:
+    """Puts ``data`` into the task's initial state, deterministically.
+
+    The home keyframe (or qpos0 with mid-range servo targets) settles for
+    SETTLE_TIME seconds; then velocities are zeroed, time is set to 0 and
+    mj_forward is run. The servo targets stay at the home targets.
+    """
+    key = mj.mj_name2id(model, mj.mjtObj.mjOBJ_KEY, HOME_KEY)
+    if key >= 0:
+        mj.mj_resetDataKeyframe(model, data, key)
+    else:
+        mj.mj_resetData(model, data)
+    data.ctrl[:] = home_ctrl(model)
+    mj.mj_step(model, data, int(round(SETTLE_TIME / model.opt.timestep)))
+    data.qvel[:] = 0.0
+    data.time = 0.0
+    mj.mj_forward(model, data)
+
+
+def agent_step(model: mj.MjModel, data: mj.MjData, u) -> float:
+    """One agent step on a bare MjData: set the servo targets for ``u``, step, return the reward."""
+    data.ctrl[:] = action_to_ctrl(model, u)
+    x_before = float(data.qpos[0])
+    mj.mj_step(model, data, n_substeps(model))
+    return float(forward_reward(x_before, data.qpos[0]))
+
+
+# ----------------------------------------------------------------- dm_control parts
+
+
+class Physics(mujoco.Physics):
+    """Physics with named accessors for the crawler."""
+
+    def torso_x(self) -> float:
+        """Torso x (m)."""
+        return float(torso_x(self.data.qpos))
+
+    def torso_pitch(self) -> float:
+        """Torso pitch (rad, positive = nose down)."""
+        return float(torso_pitch(self.data.qpos))
+
+    def joint_angles(self) -> np.ndarray:
+        """Arm joint angles (rad), shoulder first."""
+        return np.array(self.data.qpos[arm_qpos_addresses(self.model.ptr)])
+
+    def tip_contact(self) -> bool:
+        """Whether the arm tip touches the floor."""
+        tip = mj.mj_name2id(self.model.ptr, mj.mjtObj.mjOBJ_GEOM, TIP_GEOM)
+        ncon = self.data.ncon
+        if ncon == 0:
+            return False
+        geoms = np.asarray(self.data.ptr.contact.geom[:ncon])
+        return bool(np.any(geoms == tip))
+
+
+class Forward(base.Task):
+    """Crawl forward: reward = forward displacement of the torso per agent step."""
+
+    def __init__(self, sensor_noise: float = 0.0, random=None):
+        """sensor_noise: standard deviation of Gaussian noise added to the observation (0 = off)."""
+        self._sensor_noise = float(sensor_noise)
+        self._x_before = 0.0
+        super().__init__(random=random)
+
+    @property
+    def sensor_noise(self) -> float:
+        return self._sensor_noise
+
+    def initialize_episode(self, physics):
+        reset_data(physics.model.ptr, physics.data.ptr)
+        self._x_before = physics.torso_x()
+        super().initialize_episode(physics)
+
+    def action_spec(self, physics):
+        return specs.BoundedArray(shape=(physics.model.nu,), dtype=np.float64, minimum=0.0, maximum=1.0,
+                                  name="servo_targets")
+
+    def observation_spec(self, physics):
+        n = physics.model.nu
+        return collections.OrderedDict(
+            joints=specs.BoundedArray(shape=(n,), dtype=np.float64, minimum=0.0, maximum=1.0, name="joints"))
+
+    def before_step(self, action, physics):
+        action = getattr(action, "continuous_actions", action)
+        ctrl = action_to_ctrl(physics.model.ptr, action)
+        if ctrl.ndim != 1:
+            raise ValueError(f"action must have shape ({physics.model.nu},), got {np.shape(action)}")
+        np.copyto(physics.data.ctrl, ctrl)
+        self._x_before = physics.torso_x()
+
+    def get_observation(self, physics):
+        o = joint_observation(physics.model.ptr, physics.data.qpos)
+        if self._sensor_noise > 0.0:
+            o = np.clip(o + self.random.normal(0.0, self._sensor_noise, size=o.shape), 0.0, 1.0)
+        return collections.OrderedDict(joints=o)
+
+    def get_reward(self, physics):
+        return float(forward_reward(self._x_before, physics.torso_x()))
+
+
+def forward(time_limit: float = float("inf"), random=None, model: str | os.PathLike | None = None,
+            sensor_noise: float = 0.0, environment_kwargs: dict | None = None) -> control.Environment:
+    """The crawler ``forward`` task as a dm_control Environment.
+
+    Args:
+      time_limit: episode length in seconds (default: unlimited, continuing task).
+      random: seed or numpy RandomState for the task's randomness (sensor noise).
+      model: None for the default model, or a path to a crawler MJCF file.
+      sensor_noise: standard deviation of Gaussian observation noise (>= 0).
+      environment_kwargs: extra keyword arguments for control.Environment
+        (not n_sub_steps / control_timestep: the control period is fixed).
+    """
+    if isinstance(time_limit, bool) or not isinstance(time_limit, numbers.Real) or math.isnan(time_limit) \
+            or time_limit <= 0:
+        raise ValueError(f"time_limit must be a positive number of seconds, got {time_limit!r}")
+    if isinstance(sensor_noise, bool) or not isinstance(sensor_noise, numbers.Real) \
+            or not math.isfinite(sensor_noise) or sensor_noise < 0:
+        raise ValueError(f"sensor_noise must be a finite number >= 0, got {sensor_noise!r}")
+    environment_kwargs = dict(environment_kwargs or {})
+    for fixed in ("n_sub_steps", "control_timestep"):
+        if fixed in environment_kwargs:
+            raise ValueError(f"environment_kwargs may not set {fixed!r}: the control period is fixed at "
+                             f"{CONTROL_PERIOD} s")
+    compiled = load_model(model)
+    physics = Physics.from_model(wrapper.MjModel(compiled))
+    task = Forward(sensor_noise=sensor_noise, random=random)
+    try:
+        return control.Environment(physics, task, time_limit=time_limit, n_sub_steps=n_substeps(compiled),
+                                   **environment_kwargs)
+    except TypeError as error:
+        raise ValueError(f"bad environment_kwargs: {error}") from None
