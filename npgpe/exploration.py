@@ -1,0 +1,264 @@
+"""Exploration distributions μ(w̃|θ) over controller parameters (section 3 of the paper).
+
+``CholeskyGaussian``: μ(w̃|θ) = N(w, CᵀC), C upper triangular, θ = ⟨w, C⟩ of dimension n(n+3)/2,
+flattened as [w, C_{1,1:n}, C_{2,2:n}, ..., C_{n,n}] (the upper-triangular entries row by row).
+Its natural eligibility F_θ⁻¹∇_θ log μ is eq. (5), computed in O(n³) without forming F_θ.
+
+``DiagonalGaussian``: μ(w̃|θ) = Π_i N(w_i, σ_i²), θ = ⟨w, σ⟩ of dimension 2n; the O(n) variant
+that the end of section 3.3 mentions.
+
+Every array may carry leading batch axes (the trial axis K): mean (..., n), chol (..., n, n),
+std (..., n). Small matrix products and triangular solves are written as explicit loops over the
+n-long contraction index, so that a trial's numbers never depend on how many trials share the
+call (a BLAS matmul may sum in a batch-size-dependent order).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from functools import lru_cache
+
+import numpy as np
+
+LOG_2PI = float(np.log(2.0 * np.pi))
+
+
+# ----------------------------------------------------------------------------- small batched algebra
+
+def _matmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a @ b over the last two axes, summed in the fixed order k = 0, 1, ..."""
+    out = a[..., :, 0, None] * b[..., None, 0, :]
+    for k in range(1, a.shape[-1]):
+        out = out + a[..., :, k, None] * b[..., None, k, :]
+    return out
+
+
+def _matvec(a: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """a @ x over the last axes, summed in the fixed order k = 0, 1, ..."""
+    out = a[..., :, 0] * x[..., 0, None]
+    for k in range(1, a.shape[-1]):
+        out = out + a[..., :, k] * x[..., k, None]
+    return out
+
+
+def _solve_lower_transposed(chol: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """ξ with Cᵀξ = rhs, C upper triangular (forward substitution)."""
+    n = chol.shape[-1]
+    xi = np.zeros(np.broadcast_shapes(rhs.shape, chol.shape[:-1]))
+    for i in range(n):
+        acc = rhs[..., i]
+        for j in range(i):
+            acc = acc - chol[..., j, i] * xi[..., j]
+        xi[..., i] = acc / chol[..., i, i]
+    return xi
+
+
+def _solve_upper(chol: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """η with Cη = rhs, C upper triangular (back substitution)."""
+    n = chol.shape[-1]
+    eta = np.zeros(np.broadcast_shapes(rhs.shape, chol.shape[:-1]))
+    for i in reversed(range(n)):
+        acc = rhs[..., i]
+        for j in range(i + 1, n):
+            acc = acc - chol[..., i, j] * eta[..., j]
+        eta[..., i] = acc / chol[..., i, i]
+    return eta
+
+
+@lru_cache(maxsize=None)
+def upper_indices(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(rows, cols) of the upper-triangular entries of an n × n matrix, row by row."""
+    rows, cols = np.triu_indices(n)
+    rows.flags.writeable = False
+    cols.flags.writeable = False
+    return rows, cols
+
+
+@lru_cache(maxsize=None)
+def _upper_mask(n: int) -> np.ndarray:
+    mask = np.triu(np.ones((n, n)))
+    mask.flags.writeable = False
+    return mask
+
+
+@lru_cache(maxsize=None)
+def _eye(n: int) -> np.ndarray:
+    eye = np.eye(n)
+    eye.flags.writeable = False
+    return eye
+
+
+def _diagonal(a: np.ndarray) -> np.ndarray:
+    return np.diagonal(a, axis1=-2, axis2=-1)
+
+
+def _standard_normal(rng, shape: tuple[int, ...]) -> np.ndarray:
+    """ξ ~ N(0, I) of ``shape``: from one Generator, or row k from the k-th of a sequence of Generators."""
+    if isinstance(rng, np.random.Generator):
+        return rng.standard_normal(shape)
+    if isinstance(rng, Sequence) and all(isinstance(g, np.random.Generator) for g in rng):
+        if len(shape) < 2 or shape[0] != len(rng):
+            raise ValueError(f"{len(rng)} generators need a batch of shape ({len(rng)}, n), got {shape}")
+        return np.stack([g.standard_normal(shape[1:]) for g in rng])
+    raise ValueError(f"rng must be a numpy Generator or a sequence of them, got {type(rng).__name__}")
+
+
+# ----------------------------------------------------------------------------- θ flattening
+
+def theta_dim(n: int) -> int:
+    """d = n(n+3)/2, the dimension of θ = ⟨w, C⟩."""
+    return n * (n + 3) // 2
+
+
+def flatten_cholesky(mean: np.ndarray, chol: np.ndarray) -> np.ndarray:
+    """θ = [w, upper-triangular entries of C row by row], shape (..., n(n+3)/2); also flattens gradients."""
+    n = mean.shape[-1]
+    rows, cols = upper_indices(n)
+    return np.concatenate([mean, chol[..., rows, cols]], axis=-1)
+
+
+def unflatten_cholesky(theta: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(w, C) from θ laid out by ``flatten_cholesky``."""
+    theta = np.asarray(theta, dtype=float)
+    if theta.shape[-1] != theta_dim(n):
+        raise ValueError(f"θ of n = {n} needs {theta_dim(n)} entries, got {theta.shape[-1]}")
+    rows, cols = upper_indices(n)
+    chol = np.zeros(theta.shape[:-1] + (n, n))
+    chol[..., rows, cols] = theta[..., n:]
+    return theta[..., :n].copy(), chol
+
+
+def flatten_diagonal(mean: np.ndarray, std: np.ndarray) -> np.ndarray:
+    """θ = [w, σ], shape (..., 2n)."""
+    return np.concatenate([mean, std], axis=-1)
+
+
+def unflatten_diagonal(theta: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    theta = np.asarray(theta, dtype=float)
+    if theta.shape[-1] != 2 * n:
+        raise ValueError(f"θ of n = {n} needs {2 * n} entries, got {theta.shape[-1]}")
+    return theta[..., :n].copy(), theta[..., n:].copy()
+
+
+# ----------------------------------------------------------------------------- distributions
+
+class CholeskyGaussian:
+    """μ(w̃|θ) = N(w, CᵀC) with C upper triangular and a non-zero diagonal."""
+
+    def __init__(self, mean, chol):
+        self.mean = np.asarray(mean, dtype=float)
+        self.chol = np.asarray(chol, dtype=float)
+        n = self.mean.shape[-1]
+        if self.chol.shape[-2:] != (n, n) or self.chol.shape[:-2] != self.mean.shape[:-1]:
+            raise ValueError(f"chol must have shape {self.mean.shape[:-1] + (n, n)}, got {self.chol.shape}")
+        if np.any(self.chol * (1.0 - _upper_mask(n)) != 0.0):
+            raise ValueError("chol must be upper triangular")
+        self.n = n
+
+    @classmethod
+    def from_theta(cls, theta, n: int) -> "CholeskyGaussian":
+        return cls(*unflatten_cholesky(theta, n))
+
+    def to_theta(self) -> np.ndarray:
+        return flatten_cholesky(self.mean, self.chol)
+
+    @property
+    def cov(self) -> np.ndarray:
+        """Σ̃ = CᵀC."""
+        return _matmul(np.swapaxes(self.chol, -1, -2), self.chol)
+
+    @property
+    def std(self) -> np.ndarray:
+        """√diag Σ̃, the marginal standard deviations."""
+        return np.sqrt(_diagonal(self.cov))
+
+    def sample(self, rng) -> tuple[np.ndarray, np.ndarray]:
+        """(w̃, ξ) with w̃ = Cᵀξ + w, ξ ~ N(0, I) (Algorithm 1, line 3)."""
+        xi = _standard_normal(rng, self.mean.shape)
+        return _matvec(np.swapaxes(self.chol, -1, -2), xi) + self.mean, xi
+
+    def whiten(self, w_tilde) -> np.ndarray:
+        """ξ = C⁻ᵀ(w̃ − w)."""
+        return _solve_lower_transposed(self.chol, np.asarray(w_tilde, dtype=float) - self.mean)
+
+    def log_prob(self, w_tilde) -> np.ndarray:
+        """log μ(w̃|θ) = −½n log 2π − Σ_i log|c_ii| − ½|ξ|²."""
+        xi = self.whiten(w_tilde)
+        return (-0.5 * self.n * LOG_2PI - np.log(np.abs(_diagonal(self.chol))).sum(axis=-1)
+                - 0.5 * (xi * xi).sum(axis=-1))
+
+    def grad_log_prob(self, w_tilde, xi=None) -> tuple[np.ndarray, np.ndarray]:
+        """Vanilla ∇_θ log μ: (Σ̃⁻¹(w̃ − w), triu(Y C⁻ᵀ) − diag(C⁻¹)), Y = ξξᵀ (section 3.3).
+
+        ξ = C⁻ᵀ(w̃ − w) unless given (the ξ that ``sample`` drew).
+        """
+        if xi is None:
+            xi = self.whiten(w_tilde)
+        inv_chol_xi = _solve_upper(self.chol, xi)
+        grad_mean = inv_chol_xi
+        grad_chol = _upper_mask(self.n) * (xi[..., :, None] * inv_chol_xi[..., None, :])
+        grad_chol = grad_chol - _eye(self.n) / _diagonal(self.chol)[..., None, :]
+        return grad_mean, grad_chol
+
+    def natural_grad_log_prob(self, w_tilde, xi=None) -> tuple[np.ndarray, np.ndarray]:
+        """F_θ⁻¹∇_θ log μ: (w̃ − w, (triu(Y) − ½diag(Y) − ½I) C), Y = ξξᵀ; ξ = C⁻ᵀ(w̃ − w) unless given."""
+        w_tilde = np.asarray(w_tilde, dtype=float)
+        if xi is None:
+            xi = self.whiten(w_tilde)
+        y = xi[..., :, None] * xi[..., None, :]
+        eye = _eye(self.n)
+        # eq. (5): F⁻¹∇_C log μ = (triu(ξξᵀ) − ½diag(ξξᵀ) − ½I) C
+        factor = _upper_mask(self.n) * y - 0.5 * y * eye - 0.5 * eye
+        return w_tilde - self.mean, _matmul(factor, self.chol)
+
+
+class DiagonalGaussian:
+    """μ(w̃|θ) = Π_i N(w_i, σ_i²) with σ_i ≠ 0; F_θ is diagonal, so F⁻¹∇log μ costs O(n)."""
+
+    def __init__(self, mean, std):
+        self.mean = np.asarray(mean, dtype=float)
+        self.std_params = np.asarray(std, dtype=float)
+        if self.std_params.shape != self.mean.shape:
+            raise ValueError(f"std must have the shape of mean {self.mean.shape}, got {self.std_params.shape}")
+        self.n = self.mean.shape[-1]
+
+    @classmethod
+    def from_theta(cls, theta, n: int) -> "DiagonalGaussian":
+        return cls(*unflatten_diagonal(theta, n))
+
+    def to_theta(self) -> np.ndarray:
+        return flatten_diagonal(self.mean, self.std_params)
+
+    @property
+    def cov(self) -> np.ndarray:
+        """diag(σ²)."""
+        return self.std_params[..., :, None] ** 2 * _eye(self.n)
+
+    @property
+    def std(self) -> np.ndarray:
+        return np.abs(self.std_params)
+
+    def sample(self, rng) -> tuple[np.ndarray, np.ndarray]:
+        """(w̃, ξ) with w̃ = σ ⊙ ξ + w, ξ ~ N(0, I)."""
+        xi = _standard_normal(rng, self.mean.shape)
+        return self.std_params * xi + self.mean, xi
+
+    def whiten(self, w_tilde) -> np.ndarray:
+        return (np.asarray(w_tilde, dtype=float) - self.mean) / self.std_params
+
+    def log_prob(self, w_tilde) -> np.ndarray:
+        xi = self.whiten(w_tilde)
+        return -0.5 * self.n * LOG_2PI - np.log(self.std).sum(axis=-1) - 0.5 * (xi * xi).sum(axis=-1)
+
+    def grad_log_prob(self, w_tilde, xi=None) -> tuple[np.ndarray, np.ndarray]:
+        """Vanilla ∇_θ log μ: ((w̃ − w)/σ², (ξ² − 1)/σ), ξ = (w̃ − w)/σ unless given."""
+        if xi is None:
+            xi = self.whiten(w_tilde)
+        return xi / self.std_params, (xi * xi - 1.0) / self.std_params
+
+    def natural_grad_log_prob(self, w_tilde, xi=None) -> tuple[np.ndarray, np.ndarray]:
+        """F_θ⁻¹∇_θ log μ with F_θ = diag(1/σ², 2/σ²): (w̃ − w, ½(ξ² − 1)σ), eq. (5) for diagonal C."""
+        w_tilde = np.asarray(w_tilde, dtype=float)
+        if xi is None:
+            xi = self.whiten(w_tilde)
+        return w_tilde - self.mean, 0.5 * (xi * xi - 1.0) * self.std_params
