@@ -1,0 +1,187 @@
+"""μ(w̃|θ): log-density, gradients and eq. (5) against independent computations."""
+
+import numpy as np
+import pytest
+
+from npgpe import CholeskyGaussian, DiagonalGaussian, controllers
+from npgpe.exploration import flatten_cholesky, theta_dim, unflatten_cholesky
+
+
+def random_theta(rng, n):
+    mean = rng.normal(size=n)
+    chol = np.triu(rng.normal(size=(n, n)) * 0.4)
+    chol[np.diag_indices(n)] = rng.uniform(0.5, 1.5, size=n) * rng.choice([1.0, 1.0, -1.0], size=n)
+    return mean, chol
+
+
+def upper_coordinates(n):
+    return [(i, j) for i in range(n) for j in range(i, n)]
+
+
+def exact_fisher(mean, chol):
+    """F_ab = ∂_a mᵀ Σ⁻¹ ∂_b m + ½ tr(Σ⁻¹ ∂_aΣ Σ⁻¹ ∂_bΣ) over θ = [w, upper entries of C]."""
+    n = mean.size
+    sigma_inv = np.linalg.inv(chol.T @ chol)
+    d_mean, d_sigma = [], []
+    for a in range(n):
+        e = np.zeros(n)
+        e[a] = 1.0
+        d_mean.append(e)
+        d_sigma.append(np.zeros((n, n)))
+    for i, j in upper_coordinates(n):
+        unit = np.zeros((n, n))
+        unit[i, j] = 1.0
+        d_mean.append(np.zeros(n))
+        d_sigma.append(unit.T @ chol + chol.T @ unit)
+    d = len(d_mean)
+    fisher = np.empty((d, d))
+    for a in range(d):
+        for b in range(d):
+            fisher[a, b] = (d_mean[a] @ sigma_inv @ d_mean[b]
+                            + 0.5 * np.trace(sigma_inv @ d_sigma[a] @ sigma_inv @ d_sigma[b]))
+    return fisher
+
+
+def independent_log_density(w_tilde, mean, cov):
+    n = mean.size
+    diff = w_tilde - mean
+    return -0.5 * (n * np.log(2 * np.pi) + np.log(np.linalg.det(cov)) + diff @ np.linalg.inv(cov) @ diff)
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 5])
+def test_eq5_is_the_inverse_fisher_times_the_gradient(n):
+    rng = np.random.default_rng(n)
+    for _ in range(3):
+        mean, chol = random_theta(rng, n)
+        mu = CholeskyGaussian(mean, chol)
+        w_tilde, _ = mu.sample(rng)
+        gradient = flatten_cholesky(*mu.grad_log_prob(w_tilde))
+        expected = np.linalg.solve(exact_fisher(mean, chol), gradient)
+        natural = flatten_cholesky(*mu.natural_grad_log_prob(w_tilde))
+        assert natural.shape == (theta_dim(n),)
+        np.testing.assert_allclose(natural, expected, rtol=1e-10, atol=1e-10)
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 5])
+def test_grad_log_prob_matches_finite_differences(n):
+    rng = np.random.default_rng(10 + n)
+    mean, chol = random_theta(rng, n)
+    w_tilde = CholeskyGaussian(mean, chol).sample(rng)[0]
+    theta = flatten_cholesky(mean, chol)
+    h = 1e-6
+    numeric = np.empty_like(theta)
+    for a in range(theta.size):
+        step = np.zeros_like(theta)
+        step[a] = h
+        up = CholeskyGaussian(*unflatten_cholesky(theta + step, n)).log_prob(w_tilde)
+        down = CholeskyGaussian(*unflatten_cholesky(theta - step, n)).log_prob(w_tilde)
+        numeric[a] = (up - down) / (2 * h)
+    analytic = flatten_cholesky(*CholeskyGaussian(mean, chol).grad_log_prob(w_tilde))
+    np.testing.assert_allclose(analytic, numeric, rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("n", [1, 3, 5])
+def test_log_prob_and_cov_against_the_textbook_density(n):
+    rng = np.random.default_rng(20 + n)
+    mean, chol = random_theta(rng, n)
+    mu = CholeskyGaussian(mean, chol)
+    np.testing.assert_allclose(mu.cov, chol.T @ chol, rtol=1e-13, atol=1e-13)
+    for _ in range(4):
+        w_tilde = rng.normal(size=n) * 2
+        assert mu.log_prob(w_tilde) == pytest.approx(independent_log_density(w_tilde, mean, chol.T @ chol), rel=1e-10)
+
+
+def test_batched_distribution_equals_per_row():
+    rng = np.random.default_rng(3)
+    rows = [random_theta(rng, 3) for _ in range(4)]
+    batch = CholeskyGaussian(np.stack([m for m, _ in rows]), np.stack([c for _, c in rows]))
+    w_tilde = rng.normal(size=(4, 3))
+    natural_mean, natural_chol = batch.natural_grad_log_prob(w_tilde)
+    for k, (mean, chol) in enumerate(rows):
+        single = CholeskyGaussian(mean, chol)
+        assert np.array_equal(single.natural_grad_log_prob(w_tilde[k])[1], natural_chol[k])
+        assert np.array_equal(single.log_prob(w_tilde[k]), batch.log_prob(w_tilde)[k])
+
+
+def test_sample_statistics_and_the_xi_it_returns():
+    rng = np.random.default_rng(4)
+    mean, chol = random_theta(rng, 3)
+    n_samples = 200_000
+    mu = CholeskyGaussian(np.tile(mean, (n_samples, 1)), np.tile(chol, (n_samples, 1, 1)))
+    w_tilde, xi = mu.sample(rng)
+    np.testing.assert_allclose(w_tilde.mean(0), mean, atol=0.02)
+    np.testing.assert_allclose(np.cov(w_tilde.T), chol.T @ chol, atol=0.03)
+    np.testing.assert_allclose(mu.whiten(w_tilde), xi, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(xi.std(0), 1.0, atol=0.01)
+
+
+def test_sample_with_one_generator_per_trial_is_the_trials_own_draw():
+    rng = np.random.default_rng(5)
+    rows = [random_theta(rng, 2) for _ in range(3)]
+    batch = CholeskyGaussian(np.stack([m for m, _ in rows]), np.stack([c for _, c in rows]))
+    w_batch, _ = batch.sample([np.random.default_rng(s) for s in range(3)])
+    for k, (mean, chol) in enumerate(rows):
+        w_single, _ = CholeskyGaussian(mean[None], chol[None]).sample([np.random.default_rng(k)])
+        assert np.array_equal(w_batch[k], w_single[0])
+    with pytest.raises(ValueError, match="generators"):
+        batch.sample([np.random.default_rng(0)] * 2)
+
+
+def test_rejects_a_lower_triangular_factor():
+    with pytest.raises(ValueError, match="upper triangular"):
+        CholeskyGaussian(np.zeros(2), np.array([[1.0, 0.0], [0.5, 1.0]]))
+
+
+@pytest.mark.parametrize("n", [1, 2, 5])
+def test_diagonal_natural_gradient_against_its_exact_fisher(n):
+    rng = np.random.default_rng(30 + n)
+    mean = rng.normal(size=n)
+    std = rng.uniform(0.3, 2.0, size=n)
+    mu = DiagonalGaussian(mean, std)
+    w_tilde, _ = mu.sample(rng)
+    # θ = [w, σ]: ∂m/∂w_i = e_i, ∂Σ/∂σ_i = 2σ_i e_i e_iᵀ in the Gaussian Fisher formula
+    fisher = np.diag(np.concatenate([1 / std**2, 0.5 * (2 * std / std**2) ** 2]))
+    gradient = np.concatenate(mu.grad_log_prob(w_tilde))
+    np.testing.assert_allclose(np.concatenate(mu.natural_grad_log_prob(w_tilde)),
+                               np.linalg.solve(fisher, gradient), rtol=1e-10, atol=1e-12)
+    h = 1e-6
+    theta = np.concatenate([mean, std])
+    for a in range(2 * n):
+        step = np.zeros(2 * n)
+        step[a] = h
+        up = DiagonalGaussian((theta + step)[:n], (theta + step)[n:]).log_prob(w_tilde)
+        down = DiagonalGaussian((theta - step)[:n], (theta - step)[n:]).log_prob(w_tilde)
+        assert gradient[a] == pytest.approx((up - down) / (2 * h), rel=1e-6, abs=1e-6)
+    cov = np.diag(std**2)
+    assert mu.log_prob(w_tilde) == pytest.approx(independent_log_density(w_tilde, mean, cov), rel=1e-10)
+
+
+@pytest.mark.parametrize("controller", [controllers.Linear(), controllers.Linear(3, 2),
+                                        controllers.SigmoidPerceptron()])
+def test_controller_jacobian_matches_finite_differences(controller):
+    rng = np.random.default_rng(6)
+    s = rng.normal(size=(4, controller.n_state))
+    w = rng.normal(size=(4, controller.n_params))
+    jacobian = controller.jacobian(s, w)
+    assert jacobian.shape == (4, controller.n_controls, controller.n_params)
+    h = 1e-6
+    for a in range(controller.n_params):
+        step = np.zeros_like(w)
+        step[:, a] = h
+        numeric = (controller(s, w + step) - controller(s, w - step)) / (2 * h)
+        np.testing.assert_allclose(jacobian[:, :, a], numeric, rtol=1e-6, atol=1e-8)
+
+
+def test_controllers_of_the_paper():
+    lqr = controllers.for_task("lqr")
+    assert (lqr.n_state, lqr.n_controls, lqr.n_params) == (1, 1, 1)
+    assert np.array_equal(lqr(np.array([[2.0], [-1.0]]), np.array([[-0.5], [0.25]])), np.array([[-1.0], [-0.25]]))
+    crawler = controllers.for_task("crawler")
+    assert (crawler.n_state, crawler.n_controls, crawler.n_params) == (3, 2, 6)
+    s = crawler.state_from_observation(np.array([[0.2, 0.7]]))
+    assert np.array_equal(s, np.array([[0.2, 0.7, 1.0]]))
+    w = np.array([[1.0, -2.0, 0.5, 0.0, 3.0, -1.0]])
+    expected = 1 / (1 + np.exp(-np.array([0.2 - 1.4 + 0.5, 2.1 - 1.0])))
+    np.testing.assert_allclose(crawler(s, w)[0], expected, rtol=1e-14)
+    with pytest.raises(ValueError, match="unknown task"):
+        controllers.for_task("cartpole")
