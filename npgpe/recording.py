@@ -14,14 +14,31 @@ Entity paths (``<r>`` is the trial index as given in ``trials``, ``<body>``,
     trial/<r>/robot/<body>/<geom>             static Transform3D (geom pose in the body frame)
                                               + static shape (Boxes3D, Capsules3D,
                                               Cylinders3D, Ellipsoids3D or Mesh3D)
-    trial/<r>/joints/<joint>/angle            Scalars: joint angle
-    trial/<r>/joints/<joint>/command          Scalars: control command
-    trial/<r>/reward                          Scalars: immediate reward
-    trial/<r>/average_reward                  Scalars: running average reward
-    trial/<r>/controller/gain/<i>             Scalars: gain_i = ||w_i|| (row i of the mean w)
-    trial/<r>/controller/weight/<i>_<j>       Scalars: w_ij / gain_i
-    trial/<r>/theta/<k>                       Scalars: raw policy parameters theta_k
-    trial/<r>/exploration/<k>                 Scalars: exploration scale k
+    trial/<r>/joints/angle                    Scalars, J series (one per joint, named by joint):
+                                              joint angles
+    trial/<r>/joints/command                  Scalars, J series (named by joint): control commands
+    trial/<r>/reward                          Scalars, 2 series: ``reward`` (immediate reward)
+                                              and ``average_reward`` (running average)
+    trial/<r>/controller/gain                 Scalars, m series ``gain_<i>``: ||w_i|| (row i of
+                                              the mean w)
+    trial/<r>/controller/weight               Scalars, m*n series ``w_<i>_<j>``: w_ij / gain_i
+                                              (series index i*n + j)
+    trial/<r>/theta                           Scalars, d series ``theta_<k>``: raw policy
+                                              parameters
+    trial/<r>/exploration                     Scalars, K series ``exploration_<k>``:
+                                              exploration scales
+
+Every multi-valued quantity is one entity whose rows carry several scalars (a
+multi-series plot).  The series names and one colour per series (``series_colors``;
+rerun would draw all series of an entity in one colour) are logged once, as a static
+``SeriesLines`` on the entity, when the first step is logged.  This layout matters
+for the file size: every entity row costs a row id and both time columns (about 20
+bytes after compression) on top of its values, so one entity per scalar made that
+overhead the larger part of the file.  What remains per row and trial is 7 scalar
+entity rows plus one Transform3D row per body, and the values themselves: 8 bytes
+per scalar (rerun's scalars are float64; they are stored exactly) and 28 bytes per
+body pose (rerun stores translation and quaternion as float32 whatever dtype is
+given).  The body transforms stay one entity per body, which the 3D hierarchy needs.
 
 The controller paths are those of Fig. 4 (centre/right) of Miyamae et al. (2010): the
 controller mean ``w`` (``m`` controls by ``n_state``) is split into a per-joint gain,
@@ -52,6 +69,7 @@ file with the data.
 
 from __future__ import annotations
 
+import colorsys
 import os
 import shutil
 import subprocess
@@ -74,6 +92,7 @@ __all__ = [
     "Recorder",
     "geom_shapes",
     "controller_paths",
+    "series_colors",
     "viewer_command",
     "screenshot",
 ]
@@ -219,6 +238,17 @@ def _shape_archetype(shape: dict) -> Any:
     raise ValueError(f"no rerun shape for {shape['type']}")
 
 
+def series_colors(k: int) -> np.ndarray:
+    """``k`` distinct RGB colours (uint8, shape (k, 3)) for the series of one entity.
+
+    Rerun gives every series of one entity the same default colour, so the series of a
+    multi-series entity are coloured explicitly: hues spread evenly around the circle.
+    """
+    hues = (np.arange(k) / max(k, 1) + 0.6) % 1.0
+    rgb = [colorsys.hsv_to_rgb(h, 0.65, 0.95) for h in hues]
+    return np.round(np.array(rgb, dtype=float).reshape(k, 3) * 255).astype(np.uint8)
+
+
 def _wxyz_to_xyzw(q: np.ndarray) -> np.ndarray:
     return np.concatenate([q[..., 1:4], q[..., 0:1]], axis=-1)
 
@@ -300,24 +330,20 @@ class Recorder:
 
     # ------------------------------------------------------------------ static
     def blueprint(self) -> rrb.Blueprint:
-        """The default layout: a 3D view (when there is a model) beside time series."""
+        """The default layout: a 3D view (when there is a model) beside time-series views,
+        one per scalar entity (all recorded trials in each): joint angle / joint command
+        (tabs), reward, controller gain, controller weight, theta / exploration (tabs)."""
         ts = []
         t_paths = [f"trial/{r}" for r in self.trials]
 
         def view(name: str, sub: str) -> rrb.TimeSeriesView:
             return rrb.TimeSeriesView(name=name, origin="/", contents=[f"+ /{t}/{sub}" for t in t_paths])
 
-        ts.append(view("joints", "joints/**"))
-        ts.append(
-            rrb.TimeSeriesView(
-                name="reward",
-                origin="/",
-                contents=[f"+ /{t}/reward" for t in t_paths] + [f"+ /{t}/average_reward" for t in t_paths],
-            )
-        )
-        ts.append(view("controller gain", "controller/gain/**"))
-        ts.append(view("controller weight", "controller/weight/**"))
-        ts.append(rrb.Tabs(view("theta", "theta/**"), view("exploration", "exploration/**")))
+        ts.append(rrb.Tabs(view("joint angle", "joints/angle"), view("joint command", "joints/command")))
+        ts.append(view("reward", "reward"))
+        ts.append(view("controller gain", "controller/gain"))
+        ts.append(view("controller weight", "controller/weight"))
+        ts.append(rrb.Tabs(view("theta", "theta"), view("exploration", "exploration")))
         right = rrb.Vertical(*ts)
         if self.model is not None:
             center = np.array(self.model.stat.center, dtype=float)
@@ -361,12 +387,33 @@ class Recorder:
                 rec.log(ent, _shape_archetype(s), static=True)
 
     # ------------------------------------------------------------------ steps
+    def series_names(self, n_theta: int, n_exploration: int) -> dict[str, list[str]]:
+        """Series names of each scalar entity (path below ``trial/<r>/``), in column order."""
+        m, n = self.param_shape
+        return {
+            "joints/angle": list(self.joint_names),
+            "joints/command": list(self.joint_names),
+            "reward": ["reward", "average_reward"],
+            "controller/gain": [f"gain_{i}" for i in range(m)],
+            "controller/weight": [f"w_{i}_{j}" for i in range(m) for j in range(n)],
+            "theta": [f"theta_{k}" for k in range(n_theta)],
+            "exploration": [f"exploration_{k}" for k in range(n_exploration)],
+        }
+
     def _allocate(self, arrays: dict[str, np.ndarray | None]) -> None:
         c = self.chunk_rows
         self._buf = {"step": np.zeros(c, np.int64), "sim_time": np.zeros(c, np.float64)}
         for k, a in arrays.items():
             if a is not None:
                 self._buf[k] = np.zeros((c, *a.shape), np.float64)
+        names = self.series_names(arrays["theta"].shape[1], arrays["exploration_scale"].shape[1])
+        for r in self.trials:
+            for sub, series in names.items():
+                self.rec.log(
+                    f"trial/{r}/{sub}",
+                    rr.SeriesLines(names=series, colors=series_colors(len(series))),
+                    static=True,
+                )
 
     def log_step(
         self,
@@ -437,26 +484,24 @@ class Recorder:
             rr.TimeColumn("sim_time", duration=buf["sim_time"][:n]),
         ]
 
-        def scalar(path: str, values: np.ndarray) -> None:
-            rec.send_columns(path, indexes=idx, columns=rr.Scalars.columns(scalars=values))
+        def scalars(path: str, values: np.ndarray) -> None:
+            # values: (n, k) -> n rows of k scalars each (k series on one entity)
+            k = values.shape[1]
+            col = rr.Scalars.columns(scalars=np.ascontiguousarray(values).reshape(-1))
+            rec.send_columns(path, indexes=idx, columns=col.partition(np.full(n, k)))
 
         gain, weight = controller_paths(buf["mean_params"][:n], self.param_shape)
         m, nst = self.param_shape
+        weight = weight.reshape(n, len(self.trials), m * nst)
         for ti, r in enumerate(self.trials):
             base = f"trial/{r}"
-            for j, jn in enumerate(self.joint_names):
-                scalar(f"{base}/joints/{jn}/angle", buf["joint_angles"][:n, ti, j])
-                scalar(f"{base}/joints/{jn}/command", buf["commands"][:n, ti, j])
-            scalar(f"{base}/reward", buf["reward"][:n, ti])
-            scalar(f"{base}/average_reward", buf["average_reward"][:n, ti])
-            for a in range(m):
-                scalar(f"{base}/controller/gain/{a}", gain[:, ti, a])
-                for b in range(nst):
-                    scalar(f"{base}/controller/weight/{a}_{b}", weight[:, ti, a, b])
-            for k in range(buf["theta"].shape[2]):
-                scalar(f"{base}/theta/{k}", buf["theta"][:n, ti, k])
-            for k in range(buf["exploration_scale"].shape[2]):
-                scalar(f"{base}/exploration/{k}", buf["exploration_scale"][:n, ti, k])
+            scalars(f"{base}/joints/angle", buf["joint_angles"][:n, ti])
+            scalars(f"{base}/joints/command", buf["commands"][:n, ti])
+            scalars(f"{base}/reward", np.stack([buf["reward"][:n, ti], buf["average_reward"][:n, ti]], axis=1))
+            scalars(f"{base}/controller/gain", gain[:, ti])
+            scalars(f"{base}/controller/weight", weight[:, ti])
+            scalars(f"{base}/theta", buf["theta"][:n, ti])
+            scalars(f"{base}/exploration", buf["exploration_scale"][:n, ti])
             if "body_pos" in buf and "body_quat" in buf:
                 pos = buf["body_pos"][:n, ti]
                 quat = _wxyz_to_xyzw(buf["body_quat"][:n, ti])

@@ -113,7 +113,14 @@ def read_rrd(path: Path) -> tuple[dict, dict]:
 
 
 def scalars(cols: dict) -> np.ndarray:
-    return np.array([row[0] for row in cols["Scalars:scalars"]])
+    """(rows, series) array of a Scalars entity; every row must hold every series."""
+    rows = cols["Scalars:scalars"]
+    assert len({len(row) for row in rows}) == 1, "rows with differing numbers of series"
+    return np.array(rows, dtype=float)
+
+
+def series_names(static: dict, ent: str) -> list[str]:
+    return list(static[ent]["SeriesLines:names"][0])
 
 
 def fake_run(rec: Recorder, model, n_steps: int, R: int, seed: int = 0) -> dict:
@@ -154,19 +161,41 @@ def fake_run(rec: Recorder, model, n_steps: int, R: int, seed: int = 0) -> dict:
     return {k: np.array(v) for k, v in logged.items()}
 
 
-def expected_entities(trials, joints, m, n, d, k, bodies=()) -> set[str]:
+SCALAR_ENTITIES = ("joints/angle", "joints/command", "reward", "controller/gain", "controller/weight",
+                   "theta", "exploration")
+
+
+def expected_series(joints, m, n, d, k) -> dict[str, list[str]]:
+    """Series names per scalar entity (below /trial/<r>/), in column order."""
+    return {
+        "joints/angle": list(joints),
+        "joints/command": list(joints),
+        "reward": ["reward", "average_reward"],
+        "controller/gain": [f"gain_{i}" for i in range(m)],
+        "controller/weight": [f"w_{i}_{j}" for i in range(m) for j in range(n)],
+        "theta": [f"theta_{i}" for i in range(d)],
+        "exploration": [f"exploration_{i}" for i in range(k)],
+    }
+
+
+def expected_entities(trials, bodies=()) -> set[str]:
     out = set()
     for r in trials:
         b = f"/trial/{r}"
-        for j in joints:
-            out |= {f"{b}/joints/{j}/angle", f"{b}/joints/{j}/command"}
-        out |= {f"{b}/reward", f"{b}/average_reward"}
-        out |= {f"{b}/controller/gain/{i}" for i in range(m)}
-        out |= {f"{b}/controller/weight/{i}_{j}" for i in range(m) for j in range(n)}
-        out |= {f"{b}/theta/{i}" for i in range(d)}
-        out |= {f"{b}/exploration/{i}" for i in range(k)}
+        out |= {f"{b}/{e}" for e in SCALAR_ENTITIES}
         out |= {f"{b}/robot/{body}" for body in bodies}
     return out
+
+
+def check_series(static: dict, temporal: dict, trials, series: dict[str, list[str]]) -> None:
+    """Each scalar entity carries its named series, one value per series in every row."""
+    for r in trials:
+        for sub, names in series.items():
+            ent = f"/trial/{r}/{sub}"
+            assert series_names(static, ent) == names, ent
+            colors = static[ent]["SeriesLines:colors"][0]
+            assert len(colors) == len(names) and len(set(colors)) == len(names), ent  # one colour each
+            assert scalars(temporal[ent]).shape == (len(temporal[ent]["step"]), len(names)), ent
 
 
 # ---------------------------------------------------------------- tests
@@ -185,20 +214,26 @@ def test_entities_and_row_counts(tmp_path, model):
         logged = fake_run(rec, model, 100, R=2)
     static, temporal = read_rrd(path)
     bodies = ["torso", "upper", "lower", "wheel"]
-    assert set(temporal) == expected_entities(trials, ["shoulder", "elbow"], 2, 3, 6, 6, bodies)
+    assert set(temporal) == expected_entities(trials, bodies)
+    check_series(static, temporal, trials, expected_series(["shoulder", "elbow"], 2, 3, 6, 6))
     for ent, cols in temporal.items():
         assert sorted(cols["_chunks"]) == [20, 40, 40], ent  # 100 rows in chunks of <= 40
         assert cols["step"] == list(range(0, 1000, 10)), ent
         assert len(cols["sim_time"]) == 100
-    # values land on the right entity / trial
-    np.testing.assert_allclose(scalars(temporal["/trial/3/reward"]), logged["reward"][:, 1])
-    np.testing.assert_allclose(
-        scalars(temporal["/trial/0/joints/elbow/command"]), logged["commands"][:, 0, 1]
-    )
-    np.testing.assert_allclose(scalars(temporal["/trial/3/theta/5"]), logged["theta"][:, 1, 5])
-    np.testing.assert_allclose(
-        scalars(temporal["/trial/0/exploration/2"]), logged["exploration_scale"][:, 0, 2]
-    )
+    # values land on the right entity / trial / series, exactly (float64)
+    for ti, r in enumerate(trials):
+        b = f"/trial/{r}"
+        np.testing.assert_array_equal(scalars(temporal[f"{b}/joints/angle"]), logged["joint_angles"][:, ti])
+        np.testing.assert_array_equal(scalars(temporal[f"{b}/joints/command"]), logged["commands"][:, ti])
+        np.testing.assert_array_equal(
+            scalars(temporal[f"{b}/reward"]),
+            np.stack([logged["reward"][:, ti], logged["average_reward"][:, ti]], axis=1),
+        )
+        np.testing.assert_array_equal(scalars(temporal[f"{b}/theta"]), logged["theta"][:, ti])
+        np.testing.assert_array_equal(scalars(temporal[f"{b}/exploration"]), logged["exploration_scale"][:, ti])
+        gain, weight = controller_paths(logged["mean_params"][:, ti], (2, 3))
+        np.testing.assert_array_equal(scalars(temporal[f"{b}/controller/gain"]), gain)
+        np.testing.assert_array_equal(scalars(temporal[f"{b}/controller/weight"]), weight.reshape(-1, 6))
     # body transforms: world pose, quaternion converted from wxyz to xyzw
     tr = temporal["/trial/3/robot/lower"]
     lower = model.body("lower").id
@@ -228,6 +263,27 @@ def test_recording_and_application_id(tmp_path, model):
     assert [(r.application_id, r.recording_id) for r in recs] == [("npgpe", "my-run-7")]
 
 
+def _one(v):
+    return v[0] if isinstance(v, list) and len(v) == 1 else v
+
+
+def blueprint_views(reader) -> dict[str, tuple[str, list[str]]]:
+    """View display name -> (class identifier, contents queries) of the embedded blueprint."""
+    per_view: dict[str, dict] = defaultdict(dict)
+    for chunk in reader.stream(store=reader.blueprints()[0]):
+        cols = chunk_columns(chunk)
+        ent = chunk.entity_path.removesuffix("/ViewContents")
+        for key in ("ViewBlueprint:class_identifier", "ViewBlueprint:display_name", "ViewContents:query"):
+            if key in cols:
+                per_view[ent][key] = cols[key][-1]
+    out = {}
+    for v in per_view.values():
+        if "ViewBlueprint:display_name" in v:
+            name = _one(v["ViewBlueprint:display_name"])
+            out[name] = (_one(v["ViewBlueprint:class_identifier"]), list(v.get("ViewContents:query") or []))
+    return out
+
+
 def test_blueprint_embedded(tmp_path, model):
     path = tmp_path / "bp.rrd"
     with Recorder(
@@ -237,30 +293,26 @@ def test_blueprint_embedded(tmp_path, model):
     reader = RrdReader(path)
     bps = reader.blueprints()
     assert len(bps) == 1 and bps[0].application_id == "npgpe"
-    classes, names = [], []
-    for chunk in reader.stream(store=bps[0]):
-        cols = chunk_columns(chunk)
-        classes += cols.get("ViewBlueprint:class_identifier", [])
-        names += cols.get("ViewBlueprint:display_name", [])
-    flat = [c[0] if isinstance(c, list) else c for c in classes]
-    assert flat.count("3D") == 1
-    assert flat.count("TimeSeries") >= 5
-    flat_names = {n[0] if isinstance(n, list) else n for n in names}
-    assert {"robot", "joints", "reward", "controller gain", "controller weight"} <= flat_names
+    views = blueprint_views(reader)
+    kinds = [kind for kind, _ in views.values()]
+    assert kinds.count("3D") == 1 and kinds.count("TimeSeries") == 7
+    assert views["robot"] == ("3D", ["+ /world/**", "+ /trial/0/robot/**"])
+    for name, sub in [("joint angle", "joints/angle"), ("joint command", "joints/command"), ("reward", "reward"),
+                      ("controller gain", "controller/gain"), ("controller weight", "controller/weight"),
+                      ("theta", "theta"), ("exploration", "exploration")]:
+        assert views[name] == ("TimeSeries", [f"+ /trial/0/{sub}"]), name
 
 
 def test_blueprint_without_model_has_no_3d_view(tmp_path):
     path = tmp_path / "lqr.rrd"
     with Recorder(path, recording_id="lqr", model=None, trials=[0, 1], joint_names=["s"], param_shape=(1, 1)) as rec:
         fake_run(rec, None, 7, R=2)
-    reader = RrdReader(path)
-    classes = []
-    for chunk in reader.stream(store=reader.blueprints()[0]):
-        classes += chunk_columns(chunk).get("ViewBlueprint:class_identifier", [])
-    classes = [c[0] if isinstance(c, list) else c for c in classes]
-    assert "3D" not in classes and "TimeSeries" in classes
+    views = blueprint_views(RrdReader(path))
+    assert [kind for kind, _ in views.values()] == ["TimeSeries"] * 7
+    assert views["reward"][1] == ["+ /trial/0/reward", "+ /trial/1/reward"]
     static, temporal = read_rrd(path)
-    assert set(temporal) == expected_entities([0, 1], ["s"], 1, 1, 1, 1)
+    assert set(temporal) == expected_entities([0, 1])
+    check_series(static, temporal, [0, 1], expected_series(["s"], 1, 1, 1, 1))
     assert not any("/robot" in e or e.startswith("/world") for e in list(static) + list(temporal))
     assert all(sum(c["_chunks"]) == 7 for c in temporal.values())
 
@@ -338,16 +390,21 @@ def test_gain_and_weight_values(tmp_path, model):
         path, recording_id="g", model=None, trials=[5], joint_names=["a", "b"], param_shape=(m, n), chunk_rows=7
     ) as rec:
         logged = fake_run(rec, None, 20, R=1)
-    _, temporal = read_rrd(path)
+    static, temporal = read_rrd(path)
     w = logged["mean_params"][:, 0, :]  # (steps, m*n) row-major w
+    gains = scalars(temporal["/trial/5/controller/gain"])
+    weights = scalars(temporal["/trial/5/controller/weight"])
+    assert gains.shape == (20, m) and weights.shape == (20, m * n)
+    names = series_names(static, "/trial/5/controller/weight")
     for i in range(m):
         gain = [math.sqrt(sum(w[s, i * n + j] ** 2 for j in range(n))) for s in range(len(w))]
-        np.testing.assert_allclose(scalars(temporal[f"/trial/5/controller/gain/{i}"]), gain, rtol=1e-12)
+        np.testing.assert_allclose(gains[:, i], gain, rtol=1e-12)
         for j in range(n):
             ref = [w[s, i * n + j] / gain[s] if gain[s] > 0 else 0.0 for s in range(len(w))]
-            got = scalars(temporal[f"/trial/5/controller/weight/{i}_{j}"])
-            np.testing.assert_allclose(got, ref, rtol=1e-12)
-    assert scalars(temporal["/trial/5/controller/gain/0"])[3] == 0.0  # the zero row
+            col = names.index(f"w_{i}_{j}")
+            assert col == i * n + j
+            np.testing.assert_allclose(weights[:, col], ref, rtol=1e-12)
+    assert gains[3, 0] == 0.0 and np.all(weights[3, :n] == 0.0)  # the zero row
     g, wt = controller_paths(w, (m, n))
     np.testing.assert_allclose(np.linalg.norm(wt[g > 0], axis=-1), 1.0)
 
@@ -399,9 +456,15 @@ def test_killed_process_leaves_readable_file(tmp_path):
             proc.kill()
             proc.wait()
     static, temporal = read_rrd(path)
-    assert sum(temporal["/trial/0/reward"]["_chunks"]) == 100
-    np.testing.assert_array_equal(scalars(temporal["/trial/0/reward"]), np.arange(100.0))
-    assert sum(temporal["/trial/0/robot/torso"]["_chunks"]) == 100
+    assert set(temporal) == expected_entities([0], ["torso", "upper", "lower", "wheel"])
+    for ent, cols in temporal.items():
+        assert sorted(cols["_chunks"]) == [50, 50], ent  # the two flushed chunks, nothing of the buffer
+        assert cols["step"] == list(range(100)), ent
+    check_series(static, temporal, [0], expected_series(["shoulder", "elbow"], 2, 3, 6, 6))
+    reward = scalars(temporal["/trial/0/reward"])
+    np.testing.assert_array_equal(reward[:, 0], np.arange(100.0))
+    np.testing.assert_array_equal(reward[:, 1], 0.0)
+    np.testing.assert_allclose(scalars(temporal["/trial/0/controller/gain"]), math.sqrt(3.0))
     assert "/world/floor" in static
     assert len(RrdReader(path).blueprints()) == 1
 

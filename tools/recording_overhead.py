@@ -1,6 +1,7 @@
 """Measure the cost of npgpe.recording.Recorder: microseconds per log_step row and
 .rrd bytes per 1000 steps, for one trial of a 5-body model (world + 4 bodies) with
-6 controller weights.
+6 controller weights.  The parameters are drawn afresh every step, so the values do
+not compress: the size is close to the worst case.
 
     python tools/recording_overhead.py [--steps 20000] [--chunk-rows 1000]
 """
@@ -100,8 +101,17 @@ def main() -> None:
         Recorder(p0, recording_id="e", model=model, trials=[0], joint_names=["shoulder", "elbow"],
                  param_shape=(2, 3)).close()
         static_size = os.path.getsize(p0)
+        rec_for_names = Recorder(os.path.join(tmp, "names.rrd"), recording_id="n", model=None, trials=[0],
+                                 joint_names=["shoulder", "elbow"], param_shape=(2, 3))
+        rec_for_names.close()
 
-    print(f"rows: {n}, chunk_rows: {args.chunk_rows}; per row 30 scalar entities + 4 body transforms")
+    names = rec_for_names.series_names(6, 6)
+    n_series = sum(len(v) for v in names.values())
+    n_bodies = model.nbody - 1
+    print(f"rows: {n}, chunk_rows: {args.chunk_rows}; per row {len(names)} scalar entities "
+          f"({n_series} series) + {n_bodies} body transforms")
+    print(f"  values alone: {8 * n_series + 28 * n_bodies} bytes per row "
+          f"(float64 scalars, float32 translation + quaternion)")
     print(f"log_step, chunk writes and flushes included: {1e6 * (loop + close) / n:.1f} us/row")
     print(f"  buffering only (log_step without writes): {1e6 * buf_loop / n:.1f} us/row")
     print(f"  writing (send_columns + flush), one chunk of {n} rows: {1e6 * buf_close / n:.2f} us/row")
