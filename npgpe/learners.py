@@ -104,9 +104,9 @@ _TASK_DEFAULTS: dict[str, dict[str, dict[str, Any]]] = {
     "crawler": {  # placeholders, not swept
         "npg-w": {"alpha": 0.1, "init_std": 1.0},
         "npg-w-diag": {"alpha": 0.1, "init_std": 1.0},
-        "vpg-w": {"alpha": 0.01, "init_std": 1.0},
+        "vpg-w": {"alpha": 1e-3, "init_std": 1.0},
         "npg-u": {"alpha": 0.1, "init_std": 0.2},
-        "vpg-u": {"alpha": 0.01, "init_std": 0.2},
+        "vpg-u": {"alpha": 1e-3, "init_std": 0.2},
         "nac-u": {"alpha": 0.05, "init_std": 0.2, "state_basis": "linear"},
     },
 }

@@ -1,0 +1,224 @@
+"""Learners: batching bit for bit, state round trip, errors, eq. (3), and learning the LQR."""
+
+import copy
+
+import numpy as np
+import pytest
+
+import npgpe
+from npgpe import controllers
+from npgpe.learners import LEARNERS, DivergedError, default_hparams, make_learner
+from tasks import lqr
+
+NAMES = ["npg-w", "npg-w-diag", "vpg-w", "npg-u", "vpg-u", "nac-u"]
+W_STAR = lqr.riccati_gain(0.9)
+
+
+def generators(seeds):
+    return [np.random.default_rng(seed) for seed in seeds]
+
+
+def run_lqr(learner, env_rngs, steps, state=None):
+    """Drive the LQR with its pure step function; returns the rewards (steps, K) and the last state."""
+    s = np.zeros(learner.n_trials) if state is None else state
+    rewards = np.empty((steps, learner.n_trials))
+    for t in range(steps):
+        u = learner.act(s[:, None])
+        noise = np.array([lqr.NOISE_STD * g.standard_normal() for g in env_rngs])
+        s, rewards[t] = lqr.step(s, u[:, 0], noise)
+        learner.learn(rewards[t])
+    return rewards, s
+
+
+def run_toy_crawler(learner, steps):
+    """A deterministic stand-in for the crawler: o ← u, reward = a centimetre-scale "progress" u₁ − o₁."""
+    o = np.full((learner.n_trials, 2), 0.5)
+    for _ in range(steps):
+        u = learner.act(learner.controller.state_from_observation(o))
+        learner.learn(0.01 * (np.clip(u[:, 0], 0, 1) - o[:, 0]) - 0.001 * (np.clip(u[:, 1], 0, 1) - 0.5) ** 2)
+        o = np.clip(u, 0.0, 1.0)
+
+
+# ----------------------------------------------------------------------------- interface and errors
+
+def test_registry_aliases_and_defaults():
+    assert set(NAMES) | {"npgpe"} == set(LEARNERS)
+    assert LEARNERS["npgpe"] is LEARNERS["npg-w"]
+    learner = make_learner("npgpe", controllers.for_task("lqr"), generators([0]), task="lqr")
+    assert isinstance(learner, LEARNERS["npg-w"])
+    assert learner.hparams == default_hparams("npg-w", "lqr") and learner.hparams["beta"] == 0.9
+    assert default_hparams("nac-u", "crawler")["state_basis"] == "linear"
+    overridden = make_learner("vpg-u", controllers.for_task("lqr"), generators([0]), task="lqr", alpha=0.5)
+    assert overridden.hparams["alpha"] == 0.5
+    assert npgpe.__version__ == "0.1.0" and npgpe.make_learner is make_learner
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_status_shapes(name):
+    controller = controllers.for_task("crawler")
+    learner = make_learner(name, controller, generators(range(3)), task="crawler")
+    run_toy_crawler(learner, 5)
+    status = learner.status
+    m, n = controller.n_controls, controller.n_params
+    d = {"npg-w": n * (n + 3) // 2, "vpg-w": n * (n + 3) // 2, "npg-w-diag": 2 * n}.get(name, n + m * (m + 1) // 2)
+    assert status["theta"].shape == (3, d)
+    assert status["mean_params"].shape == (3, n) and np.array_equal(learner.mean_params, status["mean_params"])
+    assert status["exploration_scale"].shape == (3, m if name.endswith("-u") else n)
+    assert status["baseline"].shape == (3,)
+    assert np.all(status["exploration_scale"] > 0)
+
+
+@pytest.mark.parametrize("hparams, match", [
+    ({"alpha": 0.0}, "alpha"), ({"alpha": -1e-3}, "alpha"), ({"alpha": float("nan")}, "alpha"),
+    ({"beta": 1.0}, "beta"), ({"beta": -0.1}, "beta"), ({"beta": float("nan")}, "beta"),
+    ({"init_std": 0.0}, "init_std"), ({"min_std": -1.0}, "min_std"), ({"alpha": "big"}, "alpha"),
+    ({"learning_rate": 0.1}, "learning_rate"),
+])
+def test_bad_hyper_parameters_raise_value_error(hparams, match):
+    with pytest.raises(ValueError, match=match):
+        make_learner("npg-w", controllers.for_task("lqr"), generators([0]), task="lqr", **hparams)
+
+
+@pytest.mark.parametrize("name, hparams, match", [
+    ("npg-u", {"fisher_ridge": 0.0}, "fisher_ridge"),
+    ("nac-u", {"discount": 1.0}, "discount"),
+    ("nac-u", {"check_interval": 0}, "check_interval"),
+    ("nac-u", {"state_basis": "cubic"}, "state_basis"),
+    ("nac-u", {"beta": 0.9}, "beta"),  # NAC has no GPOMDP trace
+])
+def test_learner_specific_hyper_parameters_are_checked(name, hparams, match):
+    with pytest.raises(ValueError, match=match):
+        make_learner(name, controllers.for_task("lqr"), generators([0]), task="lqr", **hparams)
+
+
+def test_unknown_names_raise_value_error():
+    with pytest.raises(ValueError, match="npg-x"):
+        make_learner("npg-x", controllers.for_task("lqr"), generators([0]))
+    with pytest.raises(ValueError, match="cartpole"):
+        make_learner("npg-w", controllers.for_task("lqr"), generators([0]), task="cartpole")
+    with pytest.raises(ValueError, match="npg-x"):
+        default_hparams("npg-x", "lqr")
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_non_finite_reward_raises_diverged_error_naming_learner_and_trial(name):
+    learner = make_learner(name, controllers.for_task("lqr"), generators(range(3)), task="lqr")
+    run_lqr(learner, generators([7, 8, 9]), 3)
+    learner.act(np.zeros((3, 1)))
+    before = learner.state_dict()
+    with pytest.raises(DivergedError, match=rf"{name}.*trial 1"):
+        learner.learn(np.array([-1.0, np.nan, -1.0]))
+    assert issubclass(DivergedError, FloatingPointError)
+    for key, value in before.items():
+        assert np.array_equal(learner.state_dict()[key], value), key
+
+
+# ----------------------------------------------------------------------------- batching and state
+
+@pytest.mark.parametrize("name", NAMES)
+@pytest.mark.parametrize("task", ["lqr", "crawler"])
+def test_batched_trials_equal_single_trial_runs_bit_for_bit(name, task):
+    seeds = [11, 12, 13]
+    controller = controllers.for_task(task)
+    batched = make_learner(name, controller, generators(seeds), task=task)
+    singles = [make_learner(name, controller, generators([seed]), task=task) for seed in seeds]
+    if task == "lqr":
+        run_lqr(batched, generators([21, 22, 23]), 400)
+        for single, env_seed in zip(singles, [21, 22, 23]):
+            run_lqr(single, generators([env_seed]), 400)
+    else:
+        run_toy_crawler(batched, 300)
+        for single in singles:
+            run_toy_crawler(single, 300)
+    batched_state = batched.state_dict()
+    assert not np.array_equal(batched.theta[0], batched.theta[1])
+    for k, single in enumerate(singles):
+        for key, value in single.state_dict().items():
+            if value.ndim and value.shape[0] == 1:
+                assert np.array_equal(batched_state[key][k], value[0]), key
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_state_dict_round_trip_continues_bit_for_bit(name):
+    controller = controllers.for_task("lqr")
+    learner_rngs, env_rngs = generators([1, 2]), generators([3, 4])
+    learner = make_learner(name, controller, learner_rngs, task="lqr")
+    _, s = run_lqr(learner, env_rngs, 300)
+    saved = learner.state_dict()
+    assert all(isinstance(v, np.ndarray) and v.dtype != object for v in saved.values())
+    saved_rngs = copy.deepcopy(learner_rngs), copy.deepcopy(env_rngs)
+    reference, _ = run_lqr(learner, env_rngs, 300, state=s.copy())
+
+    restored_learner_rngs, restored_env_rngs = saved_rngs
+    restored = make_learner(name, controller, restored_learner_rngs, task="lqr")
+    restored.load_state_dict(saved)
+    continued, _ = run_lqr(restored, restored_env_rngs, 300, state=s.copy())
+    assert np.array_equal(reference, continued)
+    for key, value in learner.state_dict().items():
+        assert np.array_equal(restored.state_dict()[key], value), key
+    with pytest.raises(ValueError, match="theta"):
+        restored.load_state_dict({**saved, "theta": np.zeros((5, 1))})
+
+
+def test_floor_keeps_the_cholesky_diagonal_positive():
+    learner = make_learner("vpg-w", controllers.for_task("lqr"), generators([0]), task="lqr", alpha=1.0, min_std=0.05)
+    run_lqr(learner, generators([1]), 200)
+    assert learner.theta[0, 1] >= 0.05
+
+
+# ----------------------------------------------------------------------------- eq. (3)
+
+def test_online_fisher_of_eq3_converges_to_the_true_fim_of_the_control_policy():
+    """π_U = N(w s, d²) on the LQR: F = diag(E[s²]/d², 2/d²) + λI (the cross term E[ε s (ε² − d²)] = 0)."""
+    w, d, ridge = -0.5, 0.5, 1e-3
+    learner = make_learner("npg-u", controllers.for_task("lqr"), generators(range(8)), task="lqr",
+                           alpha=1e-12, init_mean=w, init_std=d, fisher_ridge=ridge)
+    run_lqr(learner, generators(range(100, 108)), 12_000)
+    # s' = (1 + w)s + dξ + δ: stationary E[s²] = (d² + 0.5²)/(1 − (1 + w)²); truncation at ±4 is 5.6σ away
+    mean_square_state = (d**2 + lqr.NOISE_STD**2) / (1 - (1 + w) ** 2)
+    true_fisher = np.diag([mean_square_state / d**2, 2 / d**2]) + ridge * np.eye(2)
+    estimate = learner.fisher.mean(axis=0)
+    np.testing.assert_allclose(np.diag(estimate), np.diag(true_fisher), rtol=0.03)
+    assert abs(estimate[0, 1]) < 0.03 * np.sqrt(true_fisher[0, 0] * true_fisher[1, 1])
+
+
+# ----------------------------------------------------------------------------- learning the LQR
+
+STEPS = 20_000
+SEEDS = range(5)
+
+
+@pytest.fixture(scope="module")
+def lqr_runs():
+    runs = {}
+    for name in NAMES:
+        learner = make_learner(name, controllers.for_task("lqr"), generators([100 + s for s in SEEDS]), task="lqr")
+        rewards, _ = run_lqr(learner, generators([200 + s for s in SEEDS]), STEPS)
+        runs[name] = learner.mean_params[:, 0], rewards
+    return runs
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_every_learner_improves_the_average_reward(lqr_runs, name):
+    _, rewards = lqr_runs[name]
+    first, last = rewards[:500].mean(axis=0), rewards[-2000:].mean(axis=0)
+    assert np.all(last > first + 0.3), (first, last)
+    assert last.mean() > 1.5 * lqr.EMPIRICAL_OPTIMUM
+
+
+@pytest.mark.parametrize("name", ["npg-w", "nac-u"])
+def test_npg_w_and_nac_u_reach_the_riccati_gain(lqr_runs, name):
+    gains, _ = lqr_runs[name]
+    assert abs(gains.mean() - W_STAR) < 0.05, gains
+    assert np.all(np.abs(gains - W_STAR) < 0.12), gains
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["npg-w", "nac-u"])
+def test_npg_w_and_nac_u_reach_the_riccati_gain_over_ten_seeds(name):
+    seeds = range(10)
+    learner = make_learner(name, controllers.for_task("lqr"), generators([300 + s for s in seeds]), task="lqr")
+    run_lqr(learner, generators([400 + s for s in seeds]), 50_000)
+    gains = learner.mean_params[:, 0]
+    assert abs(gains.mean() - W_STAR) < 0.05, gains
+    assert np.all(np.abs(gains - W_STAR) < 0.1), gains
