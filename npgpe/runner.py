@@ -47,7 +47,7 @@ class CrawlerTrials:
         self.datas = [mujoco.MjData(self.model) for _ in rngs]
         for data in self.datas:
             crawler.reset_data(self.model, data)
-        self.n_substeps = crawler.N_SUBSTEPS
+        self.n_substeps = crawler.n_substeps(self.model)
         self.control_period = crawler.CONTROL_PERIOD
         self.joint_names = [self.model.joint(int(j)).name for j in crawler.arm_joint_ids(self.model)]
         self.qpos = np.stack([d.qpos for d in self.datas])
@@ -58,7 +58,7 @@ class CrawlerTrials:
 
     def step(self, u: np.ndarray) -> np.ndarray:
         ctrl = self._crawler.action_to_ctrl(self.model, u)
-        x_before = self._crawler.torso_x(self.qpos)
+        x_before = self._crawler.torso_x(self.qpos).copy()
         for k, data in enumerate(self.datas):
             data.ctrl[:] = ctrl[k]
             mujoco.mj_step(self.model, data, nstep=self.n_substeps)

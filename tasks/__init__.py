@@ -3,7 +3,13 @@
 from __future__ import annotations
 
 import importlib
+import os
 from typing import Any
+
+# Training is headless: without a display, tell dm_control not to probe for an OpenGL renderer
+# (its GLFW probe prints a warning on every import). Set MUJOCO_GL yourself to render.
+if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
+    os.environ["MUJOCO_GL"] = "disable"
 
 # domain -> (module, {task name: constructor name})
 _DOMAINS = {
