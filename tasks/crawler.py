@@ -186,15 +186,18 @@ def action_to_ctrl(model: mj.MjModel, u) -> np.ndarray:
 
 
 def torso_x(qpos) -> np.ndarray | float:
-    """Torso x (m, from its start frame): qpos[..., 0], (..., nq) -> (...)."""
-    qpos = np.asarray(qpos, dtype=np.float64)
-    return qpos[..., 0]
+    """Torso x (m, from its start frame): qpos[..., 0], (..., nq) -> (...).
+
+    Returns a copy, never a view: a value taken before stepping stays put.
+    """
+    x = np.array(np.asarray(qpos, dtype=np.float64)[..., 0])
+    return x[()] if x.ndim == 0 else x
 
 
 def torso_pitch(qpos) -> np.ndarray | float:
-    """Torso pitch (rad, positive = nose down): qpos[..., 2], (..., nq) -> (...)."""
-    qpos = np.asarray(qpos, dtype=np.float64)
-    return qpos[..., _ROOT_PITCH_QPOS]
+    """Torso pitch (rad, positive = nose down): qpos[..., 2], (..., nq) -> (...); a copy."""
+    p = np.array(np.asarray(qpos, dtype=np.float64)[..., _ROOT_PITCH_QPOS])
+    return p[()] if p.ndim == 0 else p
 
 
 def forward_reward(x_before, x_after) -> np.ndarray | float:

@@ -339,3 +339,16 @@ def test_torso_x_and_forward_reward_are_batched():
     np.testing.assert_array_equal(crawler.torso_pitch(qpos), qpos[..., 2])
     np.testing.assert_array_equal(crawler.forward_reward(np.array([1.0, 2.0]), np.array([1.5, 1.0])), [0.5, -1.0])
     assert crawler.forward_reward(0.25, 0.75) == 0.5
+
+
+def test_torso_x_is_a_copy_not_a_view():
+    model = crawler.load_model()
+    data = mujoco.MjData(model)
+    crawler.reset_data(model, data)
+    x_single = crawler.torso_x(data.qpos)
+    qpos = np.stack([data.qpos, data.qpos])
+    x_batch = crawler.torso_x(qpos)
+    before = float(data.qpos[0])
+    data.qpos[0] += 1.0
+    qpos[:, 0] += 1.0
+    assert x_single == before and np.all(x_batch == before)
