@@ -149,3 +149,49 @@ def test_resume_after_kill_equals_uninterrupted_run(tmp_path):
     assert checkpoint.exists() and not (killed / "result.json").exists()
     assert main([*args, "--out", str(killed), "--resume"]) == 0
     _assert_same_run(reference, killed)
+
+
+def test_train_record_reads_back(tmp_path):
+    from rerun.chunk import RrdReader
+    from test_recording import read_rrd, scalars
+
+    from tasks import crawler
+
+    out = _train(tmp_path, "rec", "--task", "crawler", "--agent", "npgpe", "--steps", "100", "--trials", "3",
+                 "--record", "--record-trials", "0,2", "--record-every", "1", "--workers", "2")
+    model = crawler.load_model()
+    static, temporal = read_rrd(out / "run.rrd")
+    reader = RrdReader(out / "run.rrd")
+    assert len(reader.blueprints()) == 1
+    [entry] = reader.recordings()
+    assert entry.application_id == "npgpe"
+    bodies = {model.body(b).name for b in range(1, model.nbody)}
+    with np.load(out / "curves.npz") as curves:
+        window_reward = curves["window_reward"]  # one step per window here
+    for trial in (0, 2):
+        base = f"/trial/{trial}"
+        assert {e.rsplit("/", 1)[1] for e in temporal if e.startswith(f"{base}/robot/")} == bodies
+        assert temporal[f"{base}/joints/angle"]["step"] == list(range(100))
+        assert scalars(temporal[f"{base}/theta"]).shape == (100, 27)  # d = n(n+3)/2, n = 6
+        assert scalars(temporal[f"{base}/controller/weight"]).shape == (100, 6)
+        np.testing.assert_array_equal(scalars(temporal[f"{base}/reward"])[:, 0], window_reward[trial])
+    assert not any(e.startswith("/trial/1/") for e in temporal)
+    geoms = {(model.body(int(model.geom_bodyid[g])).name, model.geom(g).name) for g in range(model.ngeom)}
+    for trial in (0, 2):  # every geom of a moving body is a static shape under that body's entity
+        shown = {tuple(e.split("/")[-2:]) for e in static if e.startswith(f"/trial/{trial}/robot/")}
+        assert shown == {g for g in geoms if g[0] != "world"}
+    assert {e.split("/")[-1] for e in static if e.startswith("/world/")} == {n for b, n in geoms if b == "world"}
+
+
+def test_resumed_recording_continues_the_same_recording(tmp_path):
+    from rerun.chunk import RrdReader
+    from test_recording import read_rrd
+
+    args = ["--task", "lqr", "--agent", "npg-u", "--steps", "120", "--record", "--checkpoint-every", "50",
+            "--workers", "1"]
+    out = _train(tmp_path, "rec", *args)
+    assert main(["train", "--out", str(out), "--quiet", "--resume", *args]) == 0
+    first, second = out / "run.rrd", out / "run-1.rrd"
+    ids = {r.recording_id for f in (first, second) for r in RrdReader(f).recordings()}
+    assert len(ids) == 1
+    assert read_rrd(second)[1]["/trial/0/reward"]["step"] == list(range(100, 120))
