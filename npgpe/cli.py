@@ -102,6 +102,8 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--workers", type=_positive_int, default=os.cpu_count() or 1)
     train.add_argument("--window", type=_non_negative_int, default=0,
                        help="steps per learning-curve point (default steps/100)")
+    train.add_argument("--greedy-steps", type=_non_negative_int, default=None,
+                       help="steps of the final greedy evaluation (default: 500 crawler, 2000 lqr; 0: none)")
     train.add_argument("--quiet", action="store_true", help="no progress bar")
 
     replay = commands.add_parser("replay", help="open a run's recording in the rerun viewer")
@@ -133,7 +135,8 @@ def _config_from_args(args):
     return RunConfig(task=args.task, agent=args.agent, steps=args.steps, trials=args.trials, seed=args.seed,
                      hparams=hparams, task_kwargs=task_kwargs, record=args.record,
                      record_trials=args.record_trials, record_every=args.record_every,
-                     checkpoint_every=args.checkpoint_every, workers=args.workers, window=args.window)
+                     checkpoint_every=args.checkpoint_every, workers=args.workers, window=args.window,
+                     greedy_steps=-1 if args.greedy_steps is None else args.greedy_steps)
 
 
 def _validate(config) -> None:

@@ -45,8 +45,9 @@ class CrawlerTrials:
         self._crawler = crawler
         self.model = crawler.load_model(model)
         self.datas = [mujoco.MjData(self.model) for _ in rngs]
-        for data in self.datas:
-            crawler.reset_data(self.model, data)
+        crawler.reset_data(self.model, self.datas[0])  # deterministic: settle once, copy to the rest
+        for data in self.datas[1:]:
+            mujoco.mj_copyData(data, self.model, self.datas[0])
         self.n_substeps = crawler.n_substeps(self.model)
         self.control_period = crawler.CONTROL_PERIOD
         self.joint_names = [self.model.joint(int(j)).name for j in crawler.arm_joint_ids(self.model)]
@@ -165,6 +166,7 @@ class RunConfig:
     checkpoint_every: int = 0
     workers: int = 1
     window: int = 0  # steps per learning-curve point; 0 = steps // 100
+    greedy_steps: int = -1  # steps of the greedy evaluation; -1 = the task's default, 0 = none
 
     def __post_init__(self):
         if self.task not in TASKS:
@@ -177,6 +179,10 @@ class RunConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
                 raise ValueError(f"{name.replace('_', '-')} must be a non-negative integer, got {value!r}")
+        if isinstance(self.greedy_steps, bool) or not isinstance(self.greedy_steps, int) or self.greedy_steps < -1:
+            raise ValueError(f"greedy-steps must be a non-negative integer, got {self.greedy_steps!r}")
+        if self.greedy_steps == -1:
+            self.greedy_steps = GREEDY_STEPS[self.task]
         if self.window == 0:
             self.window = max(1, self.steps // 100)
         self.workers = min(self.workers, self.trials)
@@ -237,13 +243,15 @@ def _checkpoint_path(run_dir: Path, chunk: int) -> Path:
 def greedy_average_reward(config: RunConfig, trials: list[int], mean_params: np.ndarray,
                           rngs: list[np.random.Generator]) -> np.ndarray:
     """Mean reward per step of the mean controller ψ(s, w), no exploration, from the initial state."""
+    if config.greedy_steps == 0:
+        return np.full(len(trials), np.nan)
     controller = controllers_module.for_task(config.task)
     batch = make_trials(config.task, rngs, config.task_kwargs)
     total = np.zeros(len(trials))
-    for _ in range(GREEDY_STEPS[config.task]):
+    for _ in range(config.greedy_steps):
         s = controller.state_from_observation(batch.observe())
         total += batch.step(controller(s, mean_params))
-    return total / GREEDY_STEPS[config.task]
+    return total / config.greedy_steps
 
 
 def run_chunk(config: RunConfig, chunk: int, run_dir: Path | None = None, resume: bool = False,
