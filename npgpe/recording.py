@@ -346,15 +346,15 @@ class Recorder:
         ts.append(rrb.Tabs(view("theta", "theta"), view("exploration", "exploration")))
         right = rrb.Vertical(*ts)
         if self.model is not None:
-            center = np.array(self.model.stat.center, dtype=float)
+            # The camera rides on the first recorded trial's root body, so it follows the crawler.
             extent = max(float(self.model.stat.extent), 0.1)
             view3d = rrb.Spatial3DView(
                 name="robot",
-                origin="/",
+                origin=f"/{t_paths[0]}/robot/{_body_name(self.model, 1)}" if self.model.nbody > 1 else "/",
                 contents=["+ /world/**"] + [f"+ /{t}/robot/**" for t in t_paths],
                 eye_controls=rrb.EyeControls3D(
-                    position=center + extent * np.array([0.6, -2.0, 0.9]),
-                    look_target=center,
+                    position=extent * np.array([0.6, -2.0, 0.9]),
+                    look_target=[0.0, 0.0, 0.0],
                     eye_up=[0.0, 0.0, 1.0],
                 ),
             )
@@ -365,7 +365,7 @@ class Recorder:
             root,
             rrb.BlueprintPanel(state="collapsed"),
             rrb.SelectionPanel(state="collapsed"),
-            rrb.TimePanel(timeline="step"),
+            rrb.TimePanel(timeline="step", play_state="following"),
         )
 
     def _log_static(self) -> None:
