@@ -1,0 +1,42 @@
+"""Smoke tests of tools/bench_natural_gradient.py and tools/fig2_lqr.py at tiny sizes."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _run(script: str, *args: str) -> None:
+    subprocess.run([sys.executable, str(ROOT / "tools" / script), *args], cwd=ROOT, check=True,
+                   capture_output=True, text=True, timeout=60)
+
+
+def test_bench_natural_gradient_tiny(tmp_path):
+    out_json, out_png = tmp_path / "cost.json", tmp_path / "cost.png"
+    _run("bench_natural_gradient.py", "--sizes", "2", "3", "--batch", "3", "--repeats", "3", "--min-time", "0.001",
+         "--budget", "0.05", "--fit-from", "2", "--eq5-extra", "5", "--out-json", str(out_json), "--out-png", str(out_png))
+    result = json.loads(out_json.read_text())
+    assert [r["n"] for r in result["rows"]] == [2, 3] and [r["d"] for r in result["rows"]] == [5, 9]
+    for row in result["rows"]:
+        assert row["single"]["eq3_library_vs_direct_rel_diff"] < 1e-8
+        assert all(row[label][name]["median_s"] > 0 for label in ("single", "batched")
+                   for name in ("eq5", "vanilla", "eq3", "eq3_update", "eq3_solve"))
+    assert set(result["slopes_log_t_vs_log_n"]["single"]) >= {"eq5", "eq3"}
+    assert out_png.stat().st_size > 0
+
+
+def test_fig2_lqr_tiny(tmp_path):
+    out_json = tmp_path / "fig2.json"
+    _run("fig2_lqr.py", "--trials", "3", "--steps", "100", "--workers", "1", "--out-json", str(out_json),
+         "--out-dir", str(tmp_path))
+    result = json.loads(out_json.read_text())
+    assert set(result["methods"]) == {"npg-w", "npg-u", "vpg-w", "vpg-u"}
+    for m in result["methods"].values():
+        assert m["final_average_reward"]["n"] == 3 and m["final_average_reward"]["mean"] < 0
+        assert "alpha" in m["hparams"]
+    assert len(result["claims"]) == 7
+    assert (tmp_path / "fig2_lqr.png").stat().st_size > 0 and (tmp_path / "fig2_lqr_gain.png").stat().st_size > 0
