@@ -33,14 +33,6 @@ def _matmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
-def _matvec(a: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """a @ x over the last axes, summed in the fixed order k = 0, 1, ..."""
-    out = a[..., :, 0] * x[..., 0, None]
-    for k in range(1, a.shape[-1]):
-        out = out + a[..., :, k] * x[..., k, None]
-    return out
-
-
 def _solve_lower_transposed(chol: np.ndarray, rhs: np.ndarray) -> np.ndarray:
     """ξ with Cᵀξ = rhs, C upper triangular (forward substitution)."""
     n = chol.shape[-1]
@@ -169,13 +161,14 @@ class CholeskyGaussian:
 
     @property
     def std(self) -> np.ndarray:
-        """√diag Σ̃, the marginal standard deviations."""
-        return np.sqrt(_diagonal(self.cov))
+        """√diag Σ̃, the marginal standard deviations: the column norms of C."""
+        return np.sqrt(np.cumsum(self.chol * self.chol, axis=-2)[..., -1, :])
 
     def sample(self, rng) -> tuple[np.ndarray, np.ndarray]:
         """(w̃, ξ) with w̃ = Cᵀξ + w, ξ ~ N(0, I) (Algorithm 1, line 3)."""
         xi = _standard_normal(rng, self.mean.shape)
-        return _matvec(np.swapaxes(self.chol, -1, -2), xi) + self.mean, xi
+        # Cᵀξ = Σ_j ξ_j C_j (C_j: row j of C), summed in the order j = 0, 1, ...
+        return np.cumsum(xi[..., :, None] * self.chol, axis=-2)[..., -1, :] + self.mean, xi
 
     def whiten(self, w_tilde) -> np.ndarray:
         """ξ = C⁻ᵀ(w̃ − w)."""
@@ -201,15 +194,19 @@ class CholeskyGaussian:
         return grad_mean, grad_chol
 
     def natural_grad_log_prob(self, w_tilde, xi=None) -> tuple[np.ndarray, np.ndarray]:
-        """F_θ⁻¹∇_θ log μ: (w̃ − w, (triu(Y) − ½diag(Y) − ½I) C), Y = ξξᵀ; ξ = C⁻ᵀ(w̃ − w) unless given."""
+        """F_θ⁻¹∇_θ log μ: (w̃ − w, (triu(Y) − ½diag(Y) − ½I) C), Y = ξξᵀ; ξ = C⁻ᵀ(w̃ − w) unless given.
+
+        Y = ξξᵀ has rank one, so the product with C costs O(n²), not the O(n³) of a matrix
+        product: row i of triu(ξξᵀ) C is ξ_i Σ_{j≥i} ξ_j C_j, a reverse running sum of rows.
+        """
         w_tilde = np.asarray(w_tilde, dtype=float)
         if xi is None:
             xi = self.whiten(w_tilde)
-        y = xi[..., :, None] * xi[..., None, :]
-        eye = _eye(self.n)
-        # eq. (5): F⁻¹∇_C log μ = (triu(ξξᵀ) − ½diag(ξξᵀ) − ½I) C
-        factor = _upper_mask(self.n) * y - 0.5 * y * eye - 0.5 * eye
-        return w_tilde - self.mean, _matmul(factor, self.chol)
+        weighted_rows = xi[..., :, None] * self.chol  # ξ_j C_j
+        tail_sums = np.flip(np.cumsum(np.flip(weighted_rows, -2), axis=-2), -2)  # Σ_{j≥i} ξ_j C_j
+        # eq. (5): F⁻¹∇_C log μ = (triu(ξξᵀ) − ½diag(ξξᵀ) − ½I) C; row i: ξ_i Σ_{j≥i} ξ_j C_j − ½(ξ_i² + 1) C_i
+        grad_chol = xi[..., :, None] * tail_sums - 0.5 * (xi * xi + 1.0)[..., :, None] * self.chol
+        return w_tilde - self.mean, grad_chol
 
 
 class DiagonalGaussian:

@@ -185,3 +185,19 @@ def test_controllers_of_the_paper():
     np.testing.assert_allclose(crawler(s, w)[0], expected, rtol=1e-14)
     with pytest.raises(ValueError, match="unknown task"):
         controllers.for_task("cartpole")
+
+
+@pytest.mark.parametrize("n", [1, 4, 9, 16])
+def test_rank_one_eq5_equals_the_matrix_form_and_std_the_covariance(n):
+    """The O(n²) evaluation of eq. (5) against the paper's matrix product, written with numpy's @."""
+    rng = np.random.default_rng(100 + n)
+    mean, chol = random_theta(rng, n)
+    mu = CholeskyGaussian(mean, chol)
+    w_tilde, xi = mu.sample(rng)
+    np.testing.assert_allclose(w_tilde, chol.T @ xi + mean, rtol=1e-12, atol=1e-12)
+    y = np.outer(xi, xi)
+    expected = (np.triu(y) - 0.5 * np.diag(np.diag(y)) - 0.5 * np.eye(n)) @ chol
+    _, grad_chol = mu.natural_grad_log_prob(w_tilde, xi)
+    np.testing.assert_allclose(grad_chol, expected, rtol=1e-12, atol=1e-12)
+    assert np.all(np.tril(grad_chol, -1) == 0.0)
+    np.testing.assert_allclose(mu.std, np.sqrt(np.diag(chol.T @ chol)), rtol=1e-13)
