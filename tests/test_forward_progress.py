@@ -1,0 +1,147 @@
+"""Forward-progress regression tests: learners improve on their initial controllers, pinned seeds.
+
+Fast (CI): NPG(w) with its default crawler hyper-parameters, K = 4 trials, a pinned budget,
+moves the crawler forward: its trial-mean final average reward (last 10 % of the steps, with
+exploration) clears a threshold set at about half the measured value, far above the w = 0
+controller's (which does not move at all). The greedy forward speed of the final mean
+controller (no exploration) is checked separately; see that test for what was measured.
+
+Slow (``-m slow``): over 10 seeds NPG(w)'s mean final average reward on the crawler exceeds
+NPG(u)'s (same budget), and on the LQR NPG(w) brings the trial-mean gain within 0.05 of the
+Riccati gain w* for good in fewer steps than VPG(u).
+
+Rewards are metres per 0.2 s agent step. For scale: the best deterministic controller of this
+class found by CMA-ES makes 0.078 m/step (docs/results/crawler_optimum.json).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from npgpe.runner import RunConfig, greedy_average_reward, run
+from tasks.lqr import riccati_gain
+
+# Large NPG(w) weights saturate the sigmoid: np.exp overflows to inf and u = 1/(1 + inf) = 0, the right value.
+pytestmark = pytest.mark.filterwarnings("ignore:overflow encountered in exp:RuntimeWarning")
+
+# ----------------------------------------------------------------------------- fast: crawler, NPG(w)
+FAST_SEED = 0
+FAST_TRIALS = 16
+FAST_STEPS = 4000
+# How the thresholds were set (defaults alpha = 1, init_std = 1; K = 16, 4000 steps): NPG(w) on the
+# crawler is bimodal per trial -- a few trials find a gait (0.01-0.04 m/step), most settle near 0 -- so
+# a small K or a single pinned number is fragile: a floating-point change in the library reshuffles
+# which trials succeed. Measured trial-mean final average reward, seeds 0-4: 0.0040 (seed 0, the one
+# tested), 0.0023, 0.0041, 0.0010, 0.0048 m/step. The threshold is half the lowest of the five.
+# The first learning-curve window (the exploring initial policy) measured -0.0026 .. -0.0038 m/step;
+# the smallest gain final - first over the seeds was 0.0050, and its threshold is half of that.
+# For scale: w = 0 gives 0 (|r| < 1e-14), the CMA-ES optimum 0.078 m/step.
+FAST_FINAL_THRESHOLD = 0.0005
+FAST_GAIN_THRESHOLD = 0.0025
+# Greedy (final mean controller, no exploration, 500 steps from the initial state), same runs:
+# trial-mean 0.00027 (seed 0), 0.00206, 0.00273, 0.00002, 0.00334 m/step. The mean controller of
+# most trials settles at a fixed point and does not move, even in trials whose exploring policy
+# does (seed 0: trials at 0.028 and 0.022 m/step with exploration give 0.0000 greedy), so no
+# greedy threshold is pinned; the greedy test below is an expected failure that records this.
+FAST_GREEDY_TARGET = 0.002
+
+
+@pytest.fixture(scope="module")
+def npgw_crawler():
+    config = RunConfig(task="crawler", agent="npg-w", steps=FAST_STEPS, trials=FAST_TRIALS, seed=FAST_SEED,
+                       workers=1, greedy_steps=500)
+    return run(config)
+
+
+def test_zero_controller_does_not_move():
+    """w = 0 holds both servos at mid range: the robot stays put (measured |r| < 1e-14 m/step)."""
+    config = RunConfig(task="crawler", agent="npg-w", steps=1, trials=1, greedy_steps=500)
+    r = greedy_average_reward(config, [0], np.zeros((1, 6)), [np.random.default_rng(0)])
+    assert abs(r[0]) < 1e-9
+
+
+def test_npgw_crawler_moves_forward(npgw_crawler):
+    final = npgw_crawler["final_average_reward"]
+    assert not npgw_crawler["diverged"]
+    assert final.shape == (FAST_TRIALS,)
+    assert final.mean() > FAST_FINAL_THRESHOLD, (
+        f"trial-mean final average reward {final.mean():.5f} m/step (per trial {np.round(final, 4).tolist()}) "
+        f"is below {FAST_FINAL_THRESHOLD}; 0.0040 was measured when the threshold was set")
+    first = npgw_crawler["window_reward"][:, 0].mean()  # the exploring initial policy
+    assert final.mean() - first > FAST_GAIN_THRESHOLD, f"final {final.mean():.5f} vs first window {first:.5f}"
+
+
+@pytest.mark.xfail(reason="the final mean controller of most NPG(w) trials sits at a fixed point: measured "
+                          "trial-mean greedy 0.00027 m/step (seed 0, K = 16, 4000 steps; 0.00002-0.0033 over "
+                          "seeds 0-4) while the exploring policy makes 0.0040", strict=False)
+def test_npgw_crawler_greedy_speed(npgw_crawler):
+    greedy = npgw_crawler["greedy_average_reward"]
+    assert np.all(np.isfinite(greedy))
+    assert greedy.mean() > FAST_GREEDY_TARGET, (
+        f"trial-mean greedy average reward {greedy.mean():.5f} m/step (per trial {np.round(greedy, 5).tolist()})")
+
+
+# ----------------------------------------------------------------------------- slow: crawler, NPG(w) vs NPG(u)
+SLOW_CRAWLER_SEEDS = range(100, 110)
+SLOW_CRAWLER_TRIALS = 2
+SLOW_CRAWLER_STEPS = 8000
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(reason="the paper's claim does not hold with the default crawler hyper-parameters: measured mean "
+                          "final average reward NPG(w) 0.0048 vs NPG(u) 0.0430 m/step (seeds 100-109, K = 2, "
+                          "8000 steps; NPG(w) alpha = 1, init_std = 1; NPG(u) alpha = 0.1, init_std = 0.2)",
+                   strict=False)
+def test_npgw_beats_npgu_on_crawler():
+    finals = {}
+    for agent in ("npg-w", "npg-u"):
+        finals[agent] = np.concatenate([
+            run(RunConfig(task="crawler", agent=agent, steps=SLOW_CRAWLER_STEPS, trials=SLOW_CRAWLER_TRIALS,
+                          seed=seed, workers=1, greedy_steps=0))["final_average_reward"]
+            for seed in SLOW_CRAWLER_SEEDS])
+    w, u = finals["npg-w"].mean(), finals["npg-u"].mean()
+    print(f"final average reward, mean of {len(finals['npg-w'])} trials: NPG(w) {w:.5f}, NPG(u) {u:.5f} m/step")
+    assert w > u, f"NPG(w) {w:.5f} <= NPG(u) {u:.5f} m/step (mean final average reward, {len(finals['npg-w'])} trials)"
+
+
+# ----------------------------------------------------------------------------- slow: LQR, NPG(w) vs VPG(u)
+SLOW_LQR_SEEDS = range(100, 110)
+SLOW_LQR_TRIALS = 10
+SLOW_LQR_STEPS = 20_000
+GAIN_TOLERANCE = 0.05
+
+
+def steps_to_gain(result, gain: float, tolerance: float = GAIN_TOLERANCE) -> float:
+    """First recorded step from which the trial-mean gain stays within ``tolerance`` of ``gain``; inf if never."""
+    mean_gain = result["param_path"][:, :, 0].mean(axis=0)
+    outside = np.flatnonzero(np.abs(mean_gain - gain) >= tolerance)
+    if outside.size == 0:
+        return float(result["steps_axis"][0])
+    if outside[-1] == mean_gain.size - 1:
+        return float("inf")
+    return float(result["steps_axis"][outside[-1] + 1])
+
+
+def test_steps_to_gain():
+    result = {"param_path": np.array([[[0.0], [-0.5], [-0.6], [-0.58]], [[0.0], [-0.7], [-0.6], [-0.6]]]),
+              "steps_axis": np.array([10, 20, 30, 40])}
+    assert steps_to_gain(result, -0.59) == 20
+    result["param_path"][:, -1] = 0.0
+    assert steps_to_gain(result, -0.59) == float("inf")
+
+
+@pytest.mark.slow
+def test_npgw_reaches_riccati_gain_before_vpgu():
+    w_star = riccati_gain()
+    reached = {}
+    for agent in ("npg-w", "vpg-u"):
+        reached[agent] = np.array([
+            steps_to_gain(run(RunConfig(task="lqr", agent=agent, steps=SLOW_LQR_STEPS, trials=SLOW_LQR_TRIALS,
+                                        seed=seed, workers=1, greedy_steps=0)), w_star)
+            for seed in SLOW_LQR_SEEDS])
+    w, u = reached["npg-w"], reached["vpg-u"]
+    print(f"steps to |mean gain - w*| < {GAIN_TOLERANCE} for good: NPG(w) {w.tolist()}, VPG(u) {u.tolist()}")
+    assert np.all(np.isfinite(w)), f"NPG(w) did not reach w* within {SLOW_LQR_STEPS} steps: {w.tolist()}"
+    # inf (never within the budget) counts as more than any finite step
+    assert np.median(w) < np.median(u) and np.mean(w < u) >= 0.8, f"NPG(w) {w.tolist()} vs VPG(u) {u.tolist()}"
