@@ -76,7 +76,7 @@ class SigmoidPerceptron(_WeightMatrixController):
 
     def __call__(self, s, w) -> np.ndarray:
         s, w = self._check(s, w)
-        return 1.0 / (1.0 + np.exp(-self._activation(s, w)))
+        return 0.5 + 0.5 * np.tanh(0.5 * self._activation(s, w))  # = 1/(1 + e^−a), without overflow
 
     def jacobian(self, s, w) -> np.ndarray:
         """∂u_i/∂w_ij = u_i (1 − u_i) s_j."""

@@ -40,8 +40,13 @@ the largest α for which no trial ended at w > 0 or with runaway exploration (va
 scale as 1/σ and the early rewards reach −32, hence their tiny α); npg-w was refined to 2e-3
 (4e-3 lost a trial). NAC(u): forgetting 0.5 and α = 0.05 (forgetting 0.9 kept stale statistics
 from the early, far-from-optimal θ and overshot to w ≈ −0.65). Measured results: docs/LEARNERS.md.
-Crawler: w₀ = 0, C₀ = σ₀I with σ₀ = 1 (the sigmoid is most sensitive around a = 0), D₀ = 0.2I in
-control units; the crawler α are placeholders, not swept.
+Crawler: w₀ = 0, C₀ = σ₀I, D₀ = σ₀I. For npg-w, npg-u and nac-u, α and σ₀ come from the
+equal-budget sweep of ``tools/tune_crawler.py`` (results: docs/results/tuning_crawler.json); the
+other crawler values are unswept placeholders.
+
+Step sizes. The paper uses one α for all of θ. ``exploration_step`` scales the step of the
+exploration factor (C, D or σ) relative to that of w: 1 is the paper's rule, 0 freezes the
+exploration at its initial value (see docs/RESULTS.md for why this matters on the crawler).
 """
 
 from __future__ import annotations
@@ -67,6 +72,7 @@ _GPOMDP_DEFAULTS = {
     "init_mean": 0.0,       # w₀, every entry of the initial controller parameters
     "init_std": 0.5,        # σ₀, initial C = σ₀I (D = σ₀I; σ = σ₀)
     "min_std": 1e-3,        # floor on the diagonal of C (D; σ)
+    "exploration_step": 1.0,  # α_C / α: step size of the exploration factor relative to w's (paper: 1)
 }
 
 _DEFAULTS: dict[str, dict[str, Any]] = {
@@ -154,6 +160,8 @@ def _validate(name: str, hparams: dict[str, Any]) -> dict[str, Any]:
     number("min_std", 0.0, low_open=True)
     if "beta" in hparams:
         number("beta", 0.0, 1.0, high_open=True)
+    if "exploration_step" in hparams:
+        number("exploration_step", 0.0)
     if "fisher_ridge" in hparams:
         number("fisher_ridge", 0.0, low_open=True)
     if name == "nac-u":
@@ -305,6 +313,9 @@ class _GPOMDP(Learner):
         super().__init__(controller, rngs, task, **hparams)
         self.trace = np.zeros_like(self.theta)
         self.eligibility = np.zeros_like(self.theta)
+        # α for w, α · exploration_step for the exploration factor (C, D or σ)
+        self._step_sizes = np.full(self.theta.shape[1], self.hparams["alpha"])
+        self._step_sizes[self.n_params:] *= self.hparams["exploration_step"]
         self.has_eligibility = np.array(False)
 
     def _sample(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -327,7 +338,7 @@ class _GPOMDP(Learner):
         eligibility, updated = self._precondition(self.eligibility)
         trace = self.hparams["beta"] * self.trace + eligibility
         baseline_used, baseline = self._updated_baseline(r)
-        theta = self.theta + self.hparams["alpha"] * (r - baseline_used)[:, None] * trace
+        theta = self.theta + (r - baseline_used)[:, None] * self._step_sizes * trace
         theta = self._floor_exploration(theta)
         self._raise_if_not_finite(theta=theta, trace=trace)
         self.theta, self.trace, self.baseline = theta, trace, baseline

@@ -222,3 +222,21 @@ def test_npg_w_and_nac_u_reach_the_riccati_gain_over_ten_seeds(name):
     gains = learner.mean_params[:, 0]
     assert abs(gains.mean() - W_STAR) < 0.05, gains
     assert np.all(np.abs(gains - W_STAR) < 0.1), gains
+
+
+@pytest.mark.parametrize("name", ["npg-w", "npg-w-diag", "vpg-w", "npg-u", "vpg-u"])
+def test_exploration_step_scales_only_the_exploration_factor(name):
+    controller = controllers.for_task("crawler")
+    n = controller.n_params
+    steps = {}
+    for ratio in (1.0, 0.25, 0.0):
+        learner = make_learner(name, controller, generators([5, 6]), task="crawler", exploration_step=ratio)
+        before = learner.theta.copy()
+        learner.act(np.array([[0.2, 0.7, 1.0], [0.9, 0.1, 1.0]]))
+        learner.learn(np.array([0.3, -0.2]))
+        learner.act(np.array([[0.4, 0.5, 1.0], [0.6, 0.3, 1.0]]))  # the step that uses b ≠ r
+        learner.learn(np.array([0.5, -0.4]))
+        steps[ratio] = learner.theta - before
+    np.testing.assert_allclose(steps[0.25][:, :n], steps[1.0][:, :n], rtol=1e-12, atol=0)
+    np.testing.assert_allclose(steps[0.25][:, n:], 0.25 * steps[1.0][:, n:], rtol=1e-12, atol=1e-15)
+    assert np.all(steps[0.0][:, n:] == 0.0) and np.any(steps[1.0][:, n:] != 0.0)
