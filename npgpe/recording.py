@@ -424,54 +424,59 @@ class Recorder:
         commands,
         reward,
         average_reward,
-        mean_params,
         theta,
         exploration_scale,
+        mean_params=None,
         body_pos=None,
         body_quat=None,
     ) -> None:
-        """Buffer one row for every recorded trial (first axis of each array = trial)."""
+        """Buffer one row for every recorded trial (first axis of each array = trial).
+
+        ``mean_params`` (the controller mean w, row-major m × n) defaults to θ's first m·n
+        entries, which is where every learner of the project keeps w. Shapes are checked at the
+        first row; later rows are copied straight into the buffers (this runs every step).
+        """
         if self._closed:
             raise RuntimeError("Recorder is closed")
-        R = len(self.trials)
-        arrays = {
-            "joint_angles": np.asarray(joint_angles, dtype=float).reshape(R, -1),
-            "commands": np.asarray(commands, dtype=float).reshape(R, -1),
-            "reward": np.asarray(reward, dtype=float).reshape(R),
-            "average_reward": np.asarray(average_reward, dtype=float).reshape(R),
-            "mean_params": np.asarray(mean_params, dtype=float).reshape(R, -1),
-            "theta": np.asarray(theta, dtype=float).reshape(R, -1),
-            "exploration_scale": np.asarray(exploration_scale, dtype=float).reshape(R, -1),
-            "body_pos": None
-            if body_pos is None or self.model is None
-            else np.asarray(body_pos, dtype=float).reshape(R, -1, 3),
-            "body_quat": None
-            if body_quat is None or self.model is None
-            else np.asarray(body_quat, dtype=float).reshape(R, -1, 4),
-        }
+        if mean_params is None:
+            mean_params = np.asarray(theta)[:, : self.param_shape[0] * self.param_shape[1]]
+        arrays = {"joint_angles": joint_angles, "commands": commands, "reward": reward,
+                  "average_reward": average_reward, "mean_params": mean_params, "theta": theta,
+                  "exploration_scale": exploration_scale}
+        if self.model is not None:
+            arrays["body_pos"] = body_pos
+            arrays["body_quat"] = body_quat
         if self._buf is None:
-            m, n = self.param_shape
-            if arrays["mean_params"].shape[1] != m * n:
-                raise ValueError(f"mean_params has {arrays['mean_params'].shape[1]} columns, expected {m * n}")
-            J = len(self.joint_names)
-            for k in ("joint_angles", "commands"):
-                if arrays[k].shape[1] != J:
-                    raise ValueError(f"{k} has {arrays[k].shape[1]} columns, expected {J} joints")
+            arrays = self._checked_first_row(arrays)
             self._allocate(arrays)
         buf = self._buf
-        assert buf is not None
         i = self._n
         buf["step"][i] = step
         buf["sim_time"][i] = sim_time
-        for k, a in arrays.items():
-            if a is not None:
-                b = buf.get(k)
-                if b is None:
-                    raise ValueError(f"{k} was not given at the first step")
-                b[i] = a
+        try:
+            for k, a in arrays.items():
+                if a is not None:
+                    buf[k][i] = a
+        except KeyError as missing:
+            raise ValueError(f"{missing.args[0]} was not given at the first step") from None
         self._n = i + 1
         if self._n >= self.chunk_rows:
             self.flush()
+
+    def _checked_first_row(self, arrays: dict[str, Any]) -> dict[str, np.ndarray | None]:
+        R = len(self.trials)
+        shapes = {"joint_angles": (R, -1), "commands": (R, -1), "reward": (R,), "average_reward": (R,),
+                  "mean_params": (R, -1), "theta": (R, -1), "exploration_scale": (R, -1),
+                  "body_pos": (R, -1, 3), "body_quat": (R, -1, 4)}
+        checked = {k: None if a is None else np.asarray(a, dtype=float).reshape(shapes[k]) for k, a in arrays.items()}
+        m, n = self.param_shape
+        if checked["mean_params"].shape[1] != m * n:
+            raise ValueError(f"mean_params has {checked['mean_params'].shape[1]} columns, expected {m * n}")
+        J = len(self.joint_names)
+        for k in ("joint_angles", "commands"):
+            if checked[k].shape[1] != J:
+                raise ValueError(f"{k} has {checked[k].shape[1]} columns, expected {J} joints")
+        return checked
 
     def _write(self) -> None:
         n = self._n

@@ -51,6 +51,8 @@ class CrawlerTrials:
         self.n_substeps = crawler.n_substeps(self.model)
         self.control_period = crawler.CONTROL_PERIOD
         self.joint_names = [self.model.joint(int(j)).name for j in crawler.arm_joint_ids(self.model)]
+        self._arm_qpos = crawler.arm_qpos_addresses(self.model)
+        self._poses = [(d.xpos, d.xquat) for d in self.datas]  # live views into each MjData
         self.qpos = np.stack([d.qpos for d in self.datas])
         self.commands = np.zeros((len(rngs), len(self.joint_names)))
 
@@ -72,11 +74,11 @@ class CrawlerTrials:
         return float(self.datas[0].time)
 
     def joint_angles(self) -> np.ndarray:
-        return self.qpos[:, self._crawler.arm_qpos_addresses(self.model)]
+        return self.qpos[:, self._arm_qpos]
 
     def body_poses(self, trials: list[int]) -> tuple[np.ndarray, np.ndarray]:
-        return (np.stack([self.datas[k].xpos for k in trials]),
-                np.stack([self.datas[k].xquat for k in trials]))
+        return (np.stack([self._poses[k][0] for k in trials]),
+                np.stack([self._poses[k][1] for k in trials]))
 
     def get_state(self) -> dict[str, np.ndarray]:
         spec = mujoco.mjtState.mjSTATE_INTEGRATION
@@ -312,14 +314,12 @@ def run_chunk(config: RunConfig, chunk: int, run_dir: Path | None = None, resume
                 param_path[:, w] = status["mean_params"]
                 scale_path[:, w] = status["exploration_scale"]
             if recorder is not None and t % config.record_every == 0:
-                status = learner.status
                 rows = record_rows
-                xpos, xquat = batch.body_poses([rows[i] for i in range(len(rows))])
+                xpos, xquat = batch.body_poses(rows)
                 current = window_reward[rows, w] / (t - w * config.window + 1)
                 recorder.log_step(t, batch.sim_time, joint_angles=batch.joint_angles()[rows],
                                   commands=batch.commands[rows], reward=r[rows], average_reward=current,
-                                  mean_params=status["mean_params"][rows], theta=status["theta"][rows],
-                                  exploration_scale=status["exploration_scale"][rows],
+                                  theta=learner.theta[rows], exploration_scale=learner.exploration_scale()[rows],
                                   body_pos=xpos, body_quat=xquat)
             reward_sum += float(r.mean())
             if progress is not None and (t + 1) % 200 == 0:

@@ -1,18 +1,23 @@
 """Throughput of crawler training against raw physics, measured side by side in one run.
 
-Raw physics: the same model and substeps, stepped by ``mujoco.rollout`` over all K trials with one
-thread per core, the servo targets held for one control period (one rollout call per agent step),
-random targets, no learner. Training: ``npgpe.runner.run`` with NPG(w), ``--workers`` = cores,
+Raw physics, two ways, both with the same model and substeps, random servo targets held for one
+control period, no learner: ``mujoco.rollout`` over all K trials with one thread per core (one
+rollout call per agent step), and one process per core looping ``mujoco.mj_step(nstep=substeps)``
+over its share of K MjData. The ratio is taken against the faster of the two. Training: ``npgpe.runner.run`` with NPG(w), ``--workers`` = cores,
 no greedy evaluation, recording off or on (trial 0, every step). Each measurement is repeated,
 interleaved, and the median reported, with the ratio training / raw physics.
 
-    python tools/bench_throughput.py [--trials 1 10 100] [--steps 300] [--repeats 3] [--json PATH]
+    python tools/bench_throughput.py [--trials 1 10 100] [--trial-steps 100000] [--repeats 3] [--json PATH]
+
+Each measurement runs max(trial_steps / K, 1000) agent steps, so small K still runs long enough
+for the fixed costs (worker start, recording set-up) to be a small part.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import os
 import statistics
 import tempfile
@@ -48,6 +53,31 @@ def raw_physics(trials: int, steps: int, threads: int) -> float:
         return trials * steps / (time.perf_counter() - started)
 
 
+def _step_share(args) -> None:
+    trials, steps, seed = args
+    model = crawler.load_model()
+    datas = [mujoco.MjData(model) for _ in range(trials)]
+    for data in datas:
+        crawler.reset_data(model, data)
+    substeps = crawler.n_substeps(model)
+    rng = np.random.default_rng(seed)
+    for _ in range(steps):
+        ctrl = crawler.action_to_ctrl(model, rng.random((trials, model.nu)))
+        for k, data in enumerate(datas):
+            data.ctrl[:] = ctrl[k]
+            mujoco.mj_step(model, data, nstep=substeps)
+
+
+def raw_processes(trials: int, steps: int, workers: int) -> float:
+    """Trial-steps per second of bare mj_step loops, one process per core."""
+    shares = [len(part) for part in np.array_split(np.arange(trials), workers)]
+    with multiprocessing.get_context("fork").Pool(workers) as pool:
+        pool.map(_step_share, [(1, 1, 0)] * workers)  # start the workers before the clock
+        started = time.perf_counter()
+        pool.map(_step_share, [(share, steps, i) for i, share in enumerate(shares)])
+        return trials * steps / (time.perf_counter() - started)
+
+
 def training(trials: int, steps: int, workers: int, record: bool) -> float:
     with tempfile.TemporaryDirectory() as tmp:
         config = RunConfig(task="crawler", agent="npg-w", steps=steps, trials=trials, workers=workers,
@@ -60,27 +90,32 @@ def training(trials: int, steps: int, workers: int, record: bool) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--trials", type=int, nargs="+", default=[1, 10, 100])
-    parser.add_argument("--steps", type=int, default=300)
+    parser.add_argument("--trial-steps", type=int, default=100_000, help="trial-steps per measurement")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--json", type=Path, default=Path("docs/results/throughput.json"))
     args = parser.parse_args()
     cores = os.cpu_count() or 1
     rows = []
     for trials in args.trials:
-        samples = {"raw": [], "train": [], "train_record": []}
+        steps = max(args.trial_steps // trials, 1000)
+        samples = {"raw_rollout": [], "raw_processes": [], "train": [], "train_record": []}
         for _ in range(args.repeats):  # interleaved, so that load on the machine hits all three alike
-            samples["raw"].append(raw_physics(trials, args.steps, min(cores, trials)))
-            samples["train"].append(training(trials, args.steps, min(cores, trials), record=False))
-            samples["train_record"].append(training(trials, args.steps, min(cores, trials), record=True))
+            samples["raw_rollout"].append(raw_physics(trials, steps, min(cores, trials)))
+            samples["raw_processes"].append(raw_processes(trials, steps, min(cores, trials)))
+            samples["train"].append(training(trials, steps, min(cores, trials), record=False))
+            samples["train_record"].append(training(trials, steps, min(cores, trials), record=True))
         median = {k: statistics.median(v) for k, v in samples.items()}
-        row = {"trials": trials, "steps": args.steps, "cores": cores,
+        median["raw"] = max(median["raw_rollout"], median["raw_processes"])
+        row = {"trials": trials, "steps": steps, "cores": cores,
+               "raw_rollout_trial_steps_per_s": median["raw_rollout"],
+               "raw_processes_trial_steps_per_s": median["raw_processes"],
                "raw_physics_trial_steps_per_s": median["raw"],
                "training_trial_steps_per_s": median["train"],
                "training_recorded_trial_steps_per_s": median["train_record"],
                "ratio_training_to_raw": median["train"] / median["raw"],
                "recording_overhead": median["train"] / median["train_record"] - 1, "samples": samples}
         rows.append(row)
-        print(f"K={trials:>4}: raw {median['raw']:8.0f}  train {median['train']:8.0f}  "
+        print(f"K={trials:>4}: raw rollout {median['raw_rollout']:8.0f}  raw processes {median['raw_processes']:8.0f}  train {median['train']:8.0f}  "
               f"train+record {median['train_record']:8.0f} trial-steps/s   "
               f"ratio {row['ratio_training_to_raw']:.2f}   recording +{100 * row['recording_overhead']:.1f}%")
     args.json.parent.mkdir(parents=True, exist_ok=True)

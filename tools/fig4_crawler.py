@@ -25,7 +25,7 @@ Numbers written to the JSON, per method (mean ± s.e. over trials):
                            the best method's trial-mean final average reward (stated in the JSON).
     wall_seconds           per method and in total.
 
-    python tools/fig4_crawler.py [--trials 100] [--steps 12000] [--workers 2] [--seed 0]
+    python tools/fig4_crawler.py [--trials 100] [--steps 20000] [--workers 2] [--seed 0]
         [--out-json docs/results/fig4_crawler.json] [--out-dir docs/figures] [--save-npz PATH]
 """
 
@@ -192,7 +192,7 @@ def _fmt(m: dict, digits: int = 4) -> str:
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--trials", type=int, default=100)
-    parser.add_argument("--steps", type=int, default=12000)
+    parser.add_argument("--steps", type=int, default=20000)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out-json", type=Path, default=ROOT / "docs/results/fig4_crawler.json")
