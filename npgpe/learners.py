@@ -240,7 +240,8 @@ class Learner:
         """Positions in θ of the diagonal of C (D; σ), floored at min_std."""
         raise NotImplementedError
 
-    def exploration_scale(self) -> np.ndarray:
+    def exploration_scale(self, theta: np.ndarray | None = None) -> np.ndarray:
+        """√diag of the exploration covariance for θ (..., d); the learner's own θ by default."""
         raise NotImplementedError
 
     # --- shared
@@ -367,8 +368,8 @@ class NPGW(_GPOMDP):
     def _distribution(self):
         return self.distribution.from_theta(self.theta, self.n_params)
 
-    def exploration_scale(self) -> np.ndarray:
-        return self._distribution().std
+    def exploration_scale(self, theta=None) -> np.ndarray:
+        return self.distribution.from_theta(self.theta if theta is None else theta, self.n_params).std
 
     def _sample(self, s):
         mu = self._distribution()
@@ -421,11 +422,12 @@ class _ControlExploration:
     def _diagonal_of_factor(self) -> np.ndarray:
         return self.n_params + _diagonal_positions(self.n_controls)
 
-    def _factor(self) -> np.ndarray:
-        return _from_upper_entries(self.theta[:, self.n_params:], self.n_controls)
+    def _factor(self, theta=None) -> np.ndarray:
+        theta = self.theta if theta is None else theta
+        return _from_upper_entries(theta[..., self.n_params:], self.n_controls)
 
-    def exploration_scale(self) -> np.ndarray:
-        factor = self._factor()
+    def exploration_scale(self, theta=None) -> np.ndarray:
+        factor = self._factor(theta)
         return np.sqrt(_dot(np.swapaxes(factor, -1, -2), np.swapaxes(factor, -1, -2)))
 
     def _sample(self, s):

@@ -300,7 +300,10 @@ class Recorder:
         joint_names: list[str],
         param_shape: tuple[int, int],
         chunk_rows: int = 1000,
+        exploration_scale_of=None,
     ) -> None:
+        """``exploration_scale_of(theta (..., d)) -> (..., k)``, when given, lets ``log_step`` leave out
+        the exploration scale: it is then computed from the buffered θ once per chunk."""
         if chunk_rows < 1:
             raise ValueError("chunk_rows must be >= 1")
         self.path = Path(path)
@@ -311,6 +314,7 @@ class Recorder:
         self.joint_names = [_clean(j) for j in joint_names]
         self.param_shape = (int(param_shape[0]), int(param_shape[1]))
         self.chunk_rows = int(chunk_rows)
+        self.exploration_scale_of = exploration_scale_of
         self._closed = False
         self._n = 0  # rows in the buffers
         self._buf: dict[str, np.ndarray] | None = None  # allocated at the first step
@@ -425,7 +429,7 @@ class Recorder:
         reward,
         average_reward,
         theta,
-        exploration_scale,
+        exploration_scale=None,
         mean_params=None,
         body_pos=None,
         body_quat=None,
@@ -440,6 +444,8 @@ class Recorder:
             raise RuntimeError("Recorder is closed")
         if mean_params is None:
             mean_params = np.asarray(theta)[:, : self.param_shape[0] * self.param_shape[1]]
+        if exploration_scale is None and self.exploration_scale_of is None:
+            raise ValueError("exploration_scale is needed when the Recorder has no exploration_scale_of")
         arrays = {"joint_angles": joint_angles, "commands": commands, "reward": reward,
                   "average_reward": average_reward, "mean_params": mean_params, "theta": theta,
                   "exploration_scale": exploration_scale}
@@ -447,8 +453,9 @@ class Recorder:
             arrays["body_pos"] = body_pos
             arrays["body_quat"] = body_quat
         if self._buf is None:
-            arrays = self._checked_first_row(arrays)
-            self._allocate(arrays)
+            self._allocate(self._checked_first_row(arrays))
+            if arrays["exploration_scale"] is None:  # derived from the buffered θ in _write
+                del self._buf["exploration_scale"]
         buf = self._buf
         i = self._n
         buf["step"][i] = step
@@ -469,6 +476,8 @@ class Recorder:
                   "mean_params": (R, -1), "theta": (R, -1), "exploration_scale": (R, -1),
                   "body_pos": (R, -1, 3), "body_quat": (R, -1, 4)}
         checked = {k: None if a is None else np.asarray(a, dtype=float).reshape(shapes[k]) for k, a in arrays.items()}
+        if checked["exploration_scale"] is None:
+            checked["exploration_scale"] = np.asarray(self.exploration_scale_of(checked["theta"]), dtype=float)
         m, n = self.param_shape
         if checked["mean_params"].shape[1] != m * n:
             raise ValueError(f"mean_params has {checked['mean_params'].shape[1]} columns, expected {m * n}")
@@ -496,6 +505,8 @@ class Recorder:
             rec.send_columns(path, indexes=idx, columns=col.partition(np.full(n, k)))
 
         gain, weight = controller_paths(buf["mean_params"][:n], self.param_shape)
+        exploration = (self.exploration_scale_of(buf["theta"][:n]) if "exploration_scale" not in buf
+                       else buf["exploration_scale"][:n])
         m, nst = self.param_shape
         weight = weight.reshape(n, len(self.trials), m * nst)
         for ti, r in enumerate(self.trials):
@@ -506,7 +517,7 @@ class Recorder:
             scalars(f"{base}/controller/gain", gain[:, ti])
             scalars(f"{base}/controller/weight", weight[:, ti])
             scalars(f"{base}/theta", buf["theta"][:n, ti])
-            scalars(f"{base}/exploration", buf["exploration_scale"][:n, ti])
+            scalars(f"{base}/exploration", exploration[:, ti])
             if "body_pos" in buf and "body_quat" in buf:
                 pos = buf["body_pos"][:n, ti]
                 quat = _wxyz_to_xyzw(buf["body_quat"][:n, ti])

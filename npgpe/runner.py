@@ -293,7 +293,8 @@ def run_chunk(config: RunConfig, chunk: int, run_dir: Path | None = None, resume
         path = run_dir / ("run.rrd" if start == 0 or not existing else f"run-{len(existing)}.rrd")
         recorder = Recorder(path, recording_id=f"npgpe-{config.task}-{config.agent}-seed{config.seed}",
                             model=batch.model, trials=list(config.record_trials), joint_names=batch.joint_names,
-                            param_shape=(controller.n_controls, controller.n_state))
+                            param_shape=(controller.n_controls, controller.n_state),
+                            exploration_scale_of=learner.exploration_scale)
 
     diverged = False
     t = start
@@ -319,8 +320,7 @@ def run_chunk(config: RunConfig, chunk: int, run_dir: Path | None = None, resume
                 current = window_reward[rows, w] / (t - w * config.window + 1)
                 recorder.log_step(t, batch.sim_time, joint_angles=batch.joint_angles()[rows],
                                   commands=batch.commands[rows], reward=r[rows], average_reward=current,
-                                  theta=learner.theta[rows], exploration_scale=learner.exploration_scale()[rows],
-                                  body_pos=xpos, body_quat=xquat)
+                                  theta=learner.theta[rows], body_pos=xpos, body_quat=xquat)
             reward_sum += float(r.mean())
             if progress is not None and (t + 1) % 200 == 0:
                 progress(200, reward_sum / 200)

@@ -175,6 +175,11 @@ def test_train_record_reads_back(tmp_path):
         assert scalars(temporal[f"{base}/theta"]).shape == (100, 27)  # d = n(n+3)/2, n = 6
         assert scalars(temporal[f"{base}/controller/weight"]).shape == (100, 6)
         np.testing.assert_array_equal(scalars(temporal[f"{base}/reward"])[:, 0], window_reward[trial])
+        theta = scalars(temporal[f"{base}/theta"])  # [w (6), upper entries of C row by row (21)]
+        chol = np.zeros((100, 6, 6))
+        chol[:, np.triu_indices(6)[0], np.triu_indices(6)[1]] = theta[:, 6:]
+        expected = np.sqrt(np.einsum("tij,tij->tj", chol, chol))  # √diag CᵀC, the column norms of C
+        np.testing.assert_allclose(scalars(temporal[f"{base}/exploration"]), expected, rtol=1e-12)
     assert not any(e.startswith("/trial/1/") for e in temporal)
     geoms = {(model.body(int(model.geom_bodyid[g])).name, model.geom(g).name) for g in range(model.ngeom)}
     for trial in (0, 2):  # every geom of a moving body is a static shape under that body's entity

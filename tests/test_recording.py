@@ -529,3 +529,28 @@ def test_screenshot_is_not_blank(tmp_path, model):
     floor = (abs(r - g) < 6) & (abs(g - b) < 6) & (r > 90) & (r < 200)  # grey plane
     assert torso.sum() > 500, torso.sum()
     assert floor.mean() > 0.2, floor.mean()
+
+
+def test_exploration_derived_from_theta_per_chunk(tmp_path, model):
+    """Without exploration_scale, log_step buffers θ only and the Recorder derives the scale per chunk."""
+    def column_norms(theta):  # a stand-in exploration_scale_of: |θ_k| of the last three entries
+        return np.abs(np.asarray(theta)[..., -3:])
+
+    path = tmp_path / "derived.rrd"
+    rng = np.random.default_rng(3)
+    thetas = rng.normal(size=(25, 2, 9))
+    with Recorder(path, recording_id="derived", model=None, trials=[0, 4], joint_names=["s"], param_shape=(1, 6),
+                  chunk_rows=10, exploration_scale_of=column_norms) as rec:
+        for t, theta in enumerate(thetas):
+            rec.log_step(t, 0.1 * t, joint_angles=np.zeros((2, 1)), commands=np.zeros((2, 1)), reward=np.zeros(2),
+                         average_reward=np.zeros(2), theta=theta)
+    _, temporal = read_rrd(path)
+    for ti, r in enumerate([0, 4]):
+        np.testing.assert_array_equal(scalars(temporal[f"/trial/{r}/exploration"]), np.abs(thetas[:, ti, -3:]))
+        np.testing.assert_array_equal(scalars(temporal[f"/trial/{r}/controller/gain"])[:, 0],
+                                      np.linalg.norm(thetas[:, ti, :6], axis=1))
+    with Recorder(tmp_path / "x.rrd", recording_id="x", model=None, trials=[0], joint_names=["s"],
+                  param_shape=(1, 1)) as rec:
+        with pytest.raises(ValueError, match="exploration_scale"):
+            rec.log_step(0, 0.0, joint_angles=[[0.0]], commands=[[0.0]], reward=[0.0], average_reward=[0.0],
+                         theta=[[1.0]])
