@@ -6,7 +6,7 @@ all on the same seed, trials and budget; records the final average reward, the n
 trials (final reward < 0.005 m per step), the greedy speed, the largest exploration std and the
 largest |w| at the end, and the curve at quarter points.
 
-    python tools/crawler_npgw_study.py [--trials 16] [--steps 40000] [--seed 0] [--out PATH]
+    python tools/crawler_npgw_study.py [--trials 16] [--steps 40000] [--seed 3000] [--out PATH]
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--trials", type=int, default=16)
     parser.add_argument("--steps", type=int, default=40000)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=3000, help="neither the tuning (1000, 2000) nor the Fig. 4 seed (0)")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", type=Path, default=ROOT / "docs/results/npgw_study.json")
     args = parser.parse_args()
