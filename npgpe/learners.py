@@ -108,12 +108,12 @@ _TASK_DEFAULTS: dict[str, dict[str, dict[str, Any]]] = {
         "nac-u": {"alpha": 0.05},
     },
     "crawler": {  # npg-w, npg-u, nac-u: chosen by tools/tune_crawler.py; the others are placeholders
-        "npg-w": {"alpha": 1.0, "init_std": 1.0},
+        "npg-w": {"alpha": 0.3162, "init_std": 1.0},
         "npg-w-diag": {"alpha": 0.1, "init_std": 1.0},
         "vpg-w": {"alpha": 1e-3, "init_std": 1.0},
         "npg-u": {"alpha": 0.1, "init_std": 0.2},
         "vpg-u": {"alpha": 1e-3, "init_std": 0.2},
-        "nac-u": {"alpha": 50.0, "init_std": 0.1, "state_basis": "linear"},
+        "nac-u": {"alpha": 15.81, "init_std": 0.1, "state_basis": "linear"},
     },
 }
 

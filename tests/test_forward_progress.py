@@ -1,6 +1,6 @@
 """Forward-progress regression tests: learners improve on their initial controllers, pinned seeds.
 
-Fast (CI): NPG(w) with its default crawler hyper-parameters, K = 4 trials, a pinned budget,
+Fast (CI): NPG(w) with pinned hyper-parameters (α = 1, σ₀ = 1), K = 16 trials, a pinned budget,
 moves the crawler forward: its trial-mean final average reward (last 10 % of the steps, with
 exploration) clears a threshold set at about half the measured value, far above the w = 0
 controller's (which does not move at all). The greedy forward speed of the final mean
@@ -22,13 +22,11 @@ import pytest
 from npgpe.runner import RunConfig, greedy_average_reward, run
 from tasks.lqr import riccati_gain
 
-# Large NPG(w) weights saturate the sigmoid: np.exp overflows to inf and u = 1/(1 + inf) = 0, the right value.
-pytestmark = pytest.mark.filterwarnings("ignore:overflow encountered in exp:RuntimeWarning")
-
 # ----------------------------------------------------------------------------- fast: crawler, NPG(w)
 FAST_SEED = 0
 FAST_TRIALS = 16
 FAST_STEPS = 4000
+FAST_HPARAMS = {"alpha": 1.0, "init_std": 1.0}  # pinned, so that re-tuning the defaults leaves this test be
 # How the thresholds were set (defaults alpha = 1, init_std = 1; K = 16, 4000 steps): NPG(w) on the
 # crawler is bimodal per trial -- a few trials find a gait (0.01-0.04 m/step), most settle near 0 -- so
 # a small K or a single pinned number is fragile: a floating-point change in the library reshuffles
@@ -50,7 +48,7 @@ FAST_GREEDY_TARGET = 0.002
 @pytest.fixture(scope="module")
 def npgw_crawler():
     config = RunConfig(task="crawler", agent="npg-w", steps=FAST_STEPS, trials=FAST_TRIALS, seed=FAST_SEED,
-                       workers=1, greedy_steps=500)
+                       hparams=FAST_HPARAMS, workers=1, greedy_steps=500)
     return run(config)
 
 

@@ -23,13 +23,13 @@ from npgpe.runner import RunConfig, run
 from tasks import crawler
 
 ROOT = Path(__file__).resolve().parents[1]
-VARIANTS = [
-    ("npg-w", {}),
-    ("npg-w", {"alpha": 0.316}),
-    ("npg-w", {"exploration_step": 0.1}),
-    ("npg-w", {"exploration_step": 0.0}),
-    ("npg-w-diag", {"alpha": 0.316}),
-    ("npg-u", {}),
+VARIANTS = [  # explicit values, so that the study does not move when the tuned defaults do
+    ("npg-w", {"alpha": 1.0, "init_std": 1.0}),
+    ("npg-w", {"alpha": 0.316, "init_std": 1.0}),
+    ("npg-w", {"alpha": 1.0, "init_std": 1.0, "exploration_step": 0.1}),
+    ("npg-w", {"alpha": 1.0, "init_std": 1.0, "exploration_step": 0.0}),
+    ("npg-w-diag", {"alpha": 0.316, "init_std": 1.0}),
+    ("npg-u", {"alpha": 0.1, "init_std": 0.2}),
 ]
 STUCK = 0.005  # m per step
 

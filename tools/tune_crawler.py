@@ -14,7 +14,7 @@ step-size scales differ by orders of magnitude: NAC(u) moves θ once per critic 
 σ₀ (initial C = σ₀I for parameter-based, D = σ₀I for control-based exploration): the placeholder
 default and half of it, for every method alike.
 
-    python tools/tune_crawler.py [--trials 8] [--steps 8000] [--seed 1000] [--eval-seed 2000]
+    python tools/tune_crawler.py [--trials 12] [--steps 20000] [--seed 1000] [--eval-seed 2000]
         [--processes 2] [--methods npg-w npg-u nac-u] [--out docs/results/tuning_crawler.json]
 
 Grid points run in parallel, one process each (workers=1 inside), --processes at a time.
@@ -78,8 +78,8 @@ def job(args) -> dict:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--trials", type=int, default=8)
-    parser.add_argument("--steps", type=int, default=8000)
+    parser.add_argument("--trials", type=int, default=12)
+    parser.add_argument("--steps", type=int, default=20000, help="the horizon of Fig. 4: tune on the budget you report")
     parser.add_argument("--seed", type=int, default=1000, help="tuning seed")
     parser.add_argument("--eval-seed", type=int, default=2000, help="held-out seed for the chosen point")
     parser.add_argument("--processes", type=int, default=2)
