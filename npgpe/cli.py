@@ -304,11 +304,17 @@ def _replay(args) -> int:
         raise UsageError(f"replay: {path} is not an .rrd file")
     else:
         files = [path]
-    if args.screenshot is not None:
-        recording.screenshot([str(f) for f in files], str(args.screenshot))
-        print(args.screenshot)
-        return 0
-    return subprocess.call(recording.viewer_command([str(f) for f in files], web=args.web))
+    try:
+        if args.screenshot is not None:
+            recording.screenshot([str(f) for f in files], str(args.screenshot))
+            print(args.screenshot)
+            return 0
+        return subprocess.call(recording.viewer_command([str(f) for f in files], web=args.web))
+    except (RuntimeError, OSError, subprocess.TimeoutExpired) as error:
+        last = str(error).strip().splitlines()[-1] if str(error).strip() else type(error).__name__
+        print(f"error: the rerun viewer failed ({last}); headless screenshots need a Vulkan driver "
+              f"(Debian: apt-get install mesa-vulkan-drivers)", file=sys.stderr)
+        return 1
 
 
 def _list(args) -> int:

@@ -200,3 +200,14 @@ def test_resumed_recording_continues_the_same_recording(tmp_path):
     ids = {r.recording_id for f in (first, second) for r in RrdReader(f).recordings()}
     assert len(ids) == 1
     assert read_rrd(second)[1]["/trial/0/reward"]["step"] == list(range(100, 120))
+
+
+def test_replay_viewer_failure_is_one_line(tmp_path, capsys, monkeypatch):
+    out = _train(tmp_path, "rec", "--task", "lqr", "--agent", "npgpe", "--steps", "20", "--record")
+    broken = tmp_path / "broken-viewer"  # a viewer that fails as one without a Vulkan driver does
+    broken.write_text("#!/bin/sh\necho 'no suitable adapter found' >&2\nexit 1\n")
+    broken.chmod(0o755)
+    monkeypatch.setenv("RERUN_CLI_PATH", str(broken))
+    assert main(["replay", str(out), "--screenshot", str(tmp_path / "shot.png")]) == 1
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "Vulkan" in err
