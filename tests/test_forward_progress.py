@@ -3,8 +3,7 @@
 Fast (CI): NPG(w) with pinned hyper-parameters (α = 1, σ₀ = 1), K = 16 trials, a pinned budget,
 moves the crawler forward: its trial-mean final average reward (last 10 % of the steps, with
 exploration) clears a threshold set at about half the measured value, far above the w = 0
-controller's (which does not move at all). The greedy forward speed of the final mean
-controller (no exploration) is checked separately; see that test for what was measured.
+controller's (which does not move at all).
 
 Slow (``-m slow``): over 10 seeds NPG(w)'s mean final average reward on the crawler exceeds
 NPG(u)'s (same budget), and on the LQR NPG(w) brings the trial-mean gain within 0.05 of the
@@ -37,12 +36,9 @@ FAST_HPARAMS = {"alpha": 1.0, "init_std": 1.0}  # pinned, so that re-tuning the 
 # For scale: w = 0 gives 0 (|r| < 1e-14), the CMA-ES optimum 0.078 m/step.
 FAST_FINAL_THRESHOLD = 0.0005
 FAST_GAIN_THRESHOLD = 0.0025
-# Greedy (final mean controller, no exploration, 500 steps from the initial state), same runs:
-# trial-mean 0.00027 (seed 0), 0.00206, 0.00273, 0.00002, 0.00334 m/step. The mean controller of
-# most trials settles at a fixed point and does not move, even in trials whose exploring policy
-# does (seed 0: trials at 0.028 and 0.022 m/step with exploration give 0.0000 greedy), so no
-# greedy threshold is pinned; the greedy test below is an expected failure that records this.
-FAST_GREEDY_TARGET = 0.002
+# The greedy speed (final mean controller, no exploration) is not pinned: the mean controller of most
+# NPG(w) trials sits at a fixed point of the closed loop even where the exploring policy moves, and
+# whether a trial's does flips with any floating-point change (docs/RESULTS.md, Fig. 4).
 
 
 @pytest.fixture(scope="module")
@@ -70,16 +66,6 @@ def test_npgw_crawler_moves_forward(npgw_crawler):
     assert final.mean() - first > FAST_GAIN_THRESHOLD, f"final {final.mean():.5f} vs first window {first:.5f}"
 
 
-@pytest.mark.xfail(reason="the final mean controller of most NPG(w) trials sits at a fixed point: measured "
-                          "trial-mean greedy 0.00027 m/step (seed 0, K = 16, 4000 steps; 0.00002-0.0033 over "
-                          "seeds 0-4) while the exploring policy makes 0.0040", strict=False)
-def test_npgw_crawler_greedy_speed(npgw_crawler):
-    greedy = npgw_crawler["greedy_average_reward"]
-    assert np.all(np.isfinite(greedy))
-    assert greedy.mean() > FAST_GREEDY_TARGET, (
-        f"trial-mean greedy average reward {greedy.mean():.5f} m/step (per trial {np.round(greedy, 5).tolist()})")
-
-
 # ----------------------------------------------------------------------------- slow: crawler, NPG(w) vs NPG(u)
 SLOW_CRAWLER_SEEDS = range(100, 110)
 SLOW_CRAWLER_TRIALS = 2
@@ -88,8 +74,9 @@ SLOW_CRAWLER_STEPS = 8000
 
 @pytest.mark.slow
 @pytest.mark.xfail(reason="the paper's claim does not hold with the default crawler hyper-parameters: measured mean "
-                          "final average reward NPG(w) 0.0048 vs NPG(u) 0.0430 m/step (seeds 100-109, K = 2, "
-                          "8000 steps; NPG(w) alpha = 1, init_std = 1; NPG(u) alpha = 0.1, init_std = 0.2)",
+                          "final average reward NPG(w) 0.0062 vs NPG(u) 0.0427 m/step (seeds 100-109, K = 2, "
+                          "8000 steps; NPG(w) alpha = 0.316, init_std = 1; NPG(u) alpha = 0.1, init_std = 0.2; "
+                          "see docs/RESULTS.md, Fig. 4)",
                    strict=False)
 def test_npgw_beats_npgu_on_crawler():
     finals = {}
