@@ -339,7 +339,8 @@ class _GPOMDP(Learner):
         eligibility, updated = self._precondition(self.eligibility)
         trace = self.hparams["beta"] * self.trace + eligibility
         baseline_used, baseline = self._updated_baseline(r)
-        theta = self.theta + (r - baseline_used)[:, None] * self._step_sizes * trace
+        with np.errstate(over="ignore", invalid="ignore"):  # non-finite θ is caught just below
+            theta = self.theta + (r - baseline_used)[:, None] * self._step_sizes * trace
         theta = self._floor_exploration(theta)
         self._raise_if_not_finite(theta=theta, trace=trace)
         self.theta, self.trace, self.baseline = theta, trace, baseline

@@ -344,13 +344,14 @@ def run_chunk(config: RunConfig, chunk: int, run_dir: Path | None = None, resume
         progress((t + 1 - start) % 200, reward_sum / max(1, (t + 1 - start) % 200))
 
     final_params = learner.mean_params
-    if diverged:
-        greedy = np.full(K, np.nan)
+    if diverged:  # the numbers of a run that stopped early are not final: NaN, not a partial mean
+        greedy = final_average = np.full(K, np.nan)
     else:
         greedy = greedy_average_reward(config, trials, final_params, rngs["eval"])
+        final_average = tail_reward / (config.steps - tail_start)
     return {
         "trials": np.array(trials), "window_reward": window_reward, "param_path": param_path,
-        "scale_path": scale_path, "final_average_reward": tail_reward / (config.steps - tail_start),
+        "scale_path": scale_path, "final_average_reward": final_average,
         "final_mean_params": final_params, "greedy_average_reward": greedy, "diverged": diverged,
         "hparams": learner.hparams,
     }

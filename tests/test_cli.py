@@ -211,3 +211,17 @@ def test_replay_viewer_failure_is_one_line(tmp_path, capsys, monkeypatch):
     assert main(["replay", str(out), "--screenshot", str(tmp_path / "shot.png")]) == 1
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and "Vulkan" in err
+
+
+def test_diverging_run_stops_with_exit_3_and_keeps_its_checkpoint(tmp_path):
+    out = tmp_path / "diverged"
+    done = subprocess.run([*CLI, "train", "--task", "lqr", "--agent", "npg-w", "--steps", "500", "--trials", "2",
+                           "--set", "alpha=1e300", "--checkpoint-every", "1", "--workers", "1", "--quiet",
+                           "--out", str(out)], capture_output=True, text=True)
+    assert done.returncode == 3 and "Traceback" not in done.stderr
+    result = json.loads((out / "result.json").read_text())
+    assert result["diverged"] is True
+    assert all(np.isnan(v) for v in result["final_average_reward_per_trial"])
+    with np.load(out / "checkpoints" / "chunk-0.npz") as checkpoint:  # the last good step, readable
+        assert 0 < int(checkpoint["step"]) < 500
+        assert all(np.isfinite(checkpoint[k]).all() for k in checkpoint.files if k.startswith("learner/"))
