@@ -235,7 +235,7 @@ def _train(args) -> int:
 
     def progress(n, mean_reward):
         if bar is not None:
-            bar.update(n * (1 if config.workers > 1 and len(config.chunks()) > 1 else config.trials))
+            bar.update(n)
             if math.isfinite(mean_reward):
                 bar.set_postfix(avg_reward=f"{mean_reward:.4g}")
 

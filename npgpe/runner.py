@@ -340,8 +340,9 @@ def run_chunk(config: RunConfig, chunk: int, run_dir: Path | None = None, resume
     finally:
         if recorder is not None:
             recorder.close()
-    if progress is not None:
-        progress((t + 1 - start) % 200, reward_sum / max(1, (t + 1 - start) % 200))
+    remainder = (t + 1 - start) % 200
+    if progress is not None and remainder:
+        progress(remainder, reward_sum / remainder)
 
     final_params = learner.mean_params
     if diverged:  # the numbers of a run that stopped early are not final: NaN, not a partial mean
@@ -368,21 +369,27 @@ def _init_worker(counter):
 
 def _worker(args):
     config, chunk, run_dir, resume = args
+    chunk_trials = len(config.chunks()[chunk])
 
-    def progress(n, mean_reward):
+    def progress(n, mean_reward):  # counts trial-steps, summed over the workers
         with _PROGRESS.get_lock():
-            _PROGRESS.value += n
+            _PROGRESS.value += n * chunk_trials
 
     return run_chunk(config, chunk, run_dir, resume, progress)
 
 
 def run(config: RunConfig, run_dir: Path | None = None, resume: bool = False,
         progress: Callable[[int, float], None] | None = None) -> dict[str, Any]:
-    """Train every trial, split over ``config.workers`` processes; merge curves in trial order."""
+    """Train every trial, split over ``config.workers`` processes; merge curves in trial order.
+
+    ``progress(trial_steps, mean_reward)`` is called now and then with the trial-steps done since
+    the last call (mean_reward is NaN when the workers report it).
+    """
     started = time.perf_counter()
     n_chunks = len(config.chunks())
     if n_chunks == 1:
-        parts = [run_chunk(config, 0, run_dir, resume, progress)]
+        parts = [run_chunk(config, 0, run_dir, resume,
+                           None if progress is None else lambda n, reward: progress(n * config.trials, reward))]
     else:
         counter = multiprocessing.get_context("fork").Value("q", 0)
         with multiprocessing.get_context("fork").Pool(n_chunks, _init_worker, (counter,)) as pool:
