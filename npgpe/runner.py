@@ -269,7 +269,7 @@ def run_chunk(config: RunConfig, chunk: int, run_dir: Path | None = None, resume
 
     window_reward = np.zeros((K, config.n_windows))
     param_path = np.zeros((K, config.n_windows, n_params))
-    scale_path = np.zeros((K, config.n_windows, learner.status["exploration_scale"].shape[-1]))
+    scale_path = np.zeros((K, config.n_windows, learner.exploration_scale().shape[-1]))
     tail_start = config.steps - max(1, config.steps // 10)
     tail_reward = np.zeros(K)
     start = 0
@@ -306,21 +306,21 @@ def run_chunk(config: RunConfig, chunk: int, run_dir: Path | None = None, resume
             r = batch.step(u)
             learner.learn(r)
             w = t // config.window
-            window_reward[:, w] += r
+            steps_in_window = t - w * config.window + 1
+            window_reward[:, w] += r  # a sum until the window closes, then its mean
             if t >= tail_start:
                 tail_reward += r
-            if (t + 1) % config.window == 0 or t + 1 == config.steps:
-                window_reward[:, w] /= t - w * config.window + 1
-                status = learner.status
-                param_path[:, w] = status["mean_params"]
-                scale_path[:, w] = status["exploration_scale"]
             if recorder is not None and t % config.record_every == 0:
                 rows = record_rows
                 xpos, xquat = batch.body_poses(rows)
-                current = window_reward[rows, w] / (t - w * config.window + 1)
                 recorder.log_step(t, batch.sim_time, joint_angles=batch.joint_angles()[rows],
-                                  commands=batch.commands[rows], reward=r[rows], average_reward=current,
+                                  commands=batch.commands[rows], reward=r[rows],
+                                  average_reward=window_reward[rows, w] / steps_in_window,
                                   theta=learner.theta[rows], body_pos=xpos, body_quat=xquat)
+            if (t + 1) % config.window == 0 or t + 1 == config.steps:
+                window_reward[:, w] /= steps_in_window
+                param_path[:, w] = learner.mean_params
+                scale_path[:, w] = learner.exploration_scale()
             reward_sum += float(r.mean())
             if progress is not None and (t + 1) % 200 == 0:
                 progress(200, reward_sum / 200)

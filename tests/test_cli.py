@@ -225,3 +225,16 @@ def test_diverging_run_stops_with_exit_3_and_keeps_its_checkpoint(tmp_path):
     with np.load(out / "checkpoints" / "chunk-0.npz") as checkpoint:  # the last good step, readable
         assert 0 < int(checkpoint["step"]) < 500
         assert all(np.isfinite(checkpoint[k]).all() for k in checkpoint.files if k.startswith("learner/"))
+
+
+def test_recorded_average_reward_is_the_running_window_mean(tmp_path):
+    from test_recording import read_rrd, scalars
+
+    out = _train(tmp_path, "rec", "--task", "lqr", "--agent", "npgpe", "--steps", "60", "--window", "10",
+                 "--record", "--workers", "1")
+    series = scalars(read_rrd(out / "run.rrd")[1]["/trial/0/reward"])  # columns: reward, average_reward
+    reward, average = series[:, 0], series[:, 1]
+    expected = [reward[t - t % 10: t + 1].mean() for t in range(60)]
+    np.testing.assert_allclose(average, expected, rtol=1e-12)
+    with np.load(out / "curves.npz") as curves:
+        np.testing.assert_allclose(curves["window_reward"][0], reward.reshape(6, 10).mean(axis=1), rtol=1e-12)
