@@ -3,6 +3,8 @@ held-out seeds, then its statistics with rliable (Agarwal et al., NeurIPS 2021).
 
     npgpe bench --tasks crawler,lqr --methods all --budget 20000 --seeds 20 --out DIR
     npgpe bench --report DIR                       # docs/LEADERBOARD.md's results and its figures
+    npgpe bench --tune --tasks crawler,lqr --methods all --budget 20000 --seeds 4 --out DIR
+                                                   # the equal-budget tuning: DIR/hparams.json
 
 A cell is one ``npgpe.train`` run of one method on one task at one budget holding the N runs as its
 K = N trials, all from the held-out seed :data:`HELD_OUT_SEED`. The runs are independent (trial k
@@ -47,6 +49,15 @@ STUDY_VARIANTS = ("npg-w-bounded",)
 #: The method whose probability of improvement over each other method is reported.
 REFERENCE_METHOD = "npg-w"
 SCORES = ("final", "greedy")
+#: The tuning grid (docs/LEADERBOARD.md, "Tuning"): nine points for every method, centred on its registered
+#: defaults. An online learner (no episode) gets its step size α × its initial exploration std σ₀; an
+#: episodic one its episode length H × the step-size parameter :data:`TUNED_STEP` names.
+STEP_FACTORS = (10 ** -0.5, 1.0, 10 ** 0.5)  # half a decade either side of the default
+STD_FACTORS = (0.5, 1.0, 2.0)  # σ₀ of the online learners
+EPISODE_LENGTHS = (50, 100, 200)  # H, the issue's set
+TUNED_STEP = {"ars": "step_size", "pgpe": "mean_rate", "cma-es": "init_std", "sep-cma-es": "init_std",
+              "snes": "init_std", "xnes": "init_std", "fd": "step_size"}
+TUNE_FILE = "hparams.json"
 DEFAULT_HPARAMS = Path(__file__).resolve().parents[1] / "docs" / "results" / "leaderboard_hparams.json"
 BENCH_FILE = "bench.json"
 
@@ -138,6 +149,105 @@ def run(task_names: str, methods: str, budgets: str, runs: int, out: str | os.Pa
     return report
 
 
+# ----------------------------------------------------------------------------- the equal-budget tuning
+def tuning_grid(method: str, task: str) -> list[dict[str, Any]]:
+    """The nine tuning points of ``method`` on ``task`` (see :data:`STEP_FACTORS`); ValueError for a learner
+    with neither an ``alpha`` nor an entry in :data:`TUNED_STEP`."""
+    from npgpe.learners import default_hparams
+
+    defaults = default_hparams(method, task)
+
+    def scaled(key, factor):
+        return float(f"{defaults[key] * factor:.4g}")
+
+    if "horizon" in defaults and method in TUNED_STEP:
+        key = TUNED_STEP[method]
+        return [{"horizon": h, key: scaled(key, f)} for h in EPISODE_LENGTHS for f in STEP_FACTORS]
+    if "alpha" in defaults and "init_std" in defaults:
+        return [{"alpha": scaled("alpha", f), "init_std": scaled("init_std", s)} for s in STD_FACTORS
+                for f in STEP_FACTORS]
+    raise ValueError(f"--tune: no tuning grid for {method!r} (an online learner needs alpha and init_std; an "
+                     f"episodic one an entry in npgpe.bench.TUNED_STEP)")
+
+
+def tune_cells(task_names: list[str], methods: list[str], budget: int, trials: int) -> list:
+    """One RunConfig per task × method × grid point: ``trials`` trials of the tuning seed."""
+    if isinstance(trials, bool) or not isinstance(trials, int) or trials < 1:
+        raise ValueError(f"--seeds must be a positive integer (tuning trials per grid point), got {trials!r}")
+    return [sweep.make_config(task=task, agent=method, steps=budget, trials=trials, seed=TUNING_SEED,
+                              hparams=point, greedy_steps=GREEDY_STEPS)
+            for task in task_names for method in methods for point in tuning_grid(method, task)]
+
+
+def choose(rows: list[dict[str, Any]], budget: int, trials: int) -> dict[str, Any]:
+    """The hyper-parameter table (``--hparams``' format) from a tuning's rows: for each task and method the
+    grid point with the highest mean final average reward over its trials; a diverged or failed point is
+    never chosen (a method with none left keeps its registered defaults, and the table says so)."""
+    table: dict[str, dict[str, Any]] = {}
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for row in rows:
+        groups.setdefault((row["task"], row["agent"]), []).append(row)
+    for (task, method), members in groups.items():
+        eligible = [r for r in members if r["status"] == "done" and not r["diverged"]
+                    and np.isfinite(r["final_average_reward"])]
+        entry: dict[str, Any]
+        if eligible:
+            best = max(eligible, key=lambda r: r["final_average_reward"])
+            point = {k: v for k, v in json.loads(best["hparams"]).items() if k in tuning_grid(method, task)[0]}
+            entry = {"hparams": point, "tuning_final_average_reward": float(best["final_average_reward"]),
+                     "source": f"npgpe bench --tune: best final average reward of {len(members)} grid points x "
+                               f"{trials} trials x {budget} steps on seed {TUNING_SEED}"}
+        else:
+            entry = {"hparams": {}, "source": f"registered defaults: all {len(members)} tuning points diverged "
+                                              f"or failed (seed {TUNING_SEED})"}
+        entry["grid"] = {json.dumps({k: v for k, v in json.loads(r["hparams"]).items()
+                                     if k in tuning_grid(method, task)[0]}, sort_keys=True):
+                         (float(r["final_average_reward"]) if r["status"] == "done" else None) for r in members}
+        table.setdefault(task, {})[method] = entry
+    return {"description": "Hyper-parameters of the leaderboard's methods per task, chosen by `npgpe bench --tune` "
+                           "(docs/LEADERBOARD.md, 'Tuning'): every method had the same budget, nine grid points x "
+                           f"{trials} trials x {budget} agent steps on the tuning seed {TUNING_SEED}; 'grid' holds "
+                           "each point's mean final average reward.",
+            "tuning": {"seed": TUNING_SEED, "budget": budget, "trials": trials, "step_factors": list(STEP_FACTORS),
+                       "std_factors": list(STD_FACTORS), "episode_lengths": list(EPISODE_LENGTHS),
+                       "tuned_step": TUNED_STEP},
+            "tasks": table}
+
+
+def tune(task_names: str, methods: str, budget: str, trials: int, out: str | os.PathLike, *,
+         address: str | None = None, num_cpus: int | None = None, retries: int = 2,
+         progress: bool = False) -> dict[str, Any]:
+    """Run the tuning's missing cells into ``out`` and write the chosen table to ``out/hparams.json`` once
+    every cell is done (``npgpe bench --hparams out/hparams.json`` then uses it); ValueError on bad input,
+    before anything is written."""
+    chosen_tasks = sweep.parse_names(task_names, "--tasks", list(task_registry.names()))
+    chosen = parse_methods(methods)
+    budgets = parse_budgets(budget)
+    if len(budgets) != 1:
+        raise ValueError(f"--tune takes one --budget (the budget the choice is for), got {budget!r}")
+    configs = tune_cells(chosen_tasks, chosen, budgets[0], trials)
+    keys = sorted({key for config in configs for key in config.hparams})
+    report = sweep.run(configs, out, address=address, num_cpus=num_cpus, retries=retries, swept_keys=keys,
+                       progress=progress)
+    if not report["failed"]:
+        from npgpe.api import write_json
+
+        rows = [{**row, "final_average_reward": float(row["final_average_reward"])} for row in report["rows"]]
+        report["table"] = choose(rows, budgets[0], trials)
+        write_json(Path(out) / TUNE_FILE, report["table"])
+    return report
+
+
+def format_choice(table: dict[str, Any]) -> str:
+    lines = []
+    for task, methods in table["tasks"].items():
+        for method, entry in methods.items():
+            value = entry.get("tuning_final_average_reward")
+            lines.append(f"{task:9s} {method:11s} {json.dumps(entry['hparams'], sort_keys=True):44s} "
+                         f"{'' if value is None else f'{value:.5g}'}")
+    return "\n".join(lines)
+
+
 def _read_bench(out: Path) -> dict[str, Any]:
     try:
         return json.loads((out / BENCH_FILE).read_text())
@@ -202,6 +312,7 @@ def normalised(values: np.ndarray, low: float, optimum: float) -> np.ndarray:
     return np.where(np.isfinite(scaled), scaled, -1.0)
 
 
-__all__ = ["GREEDY_STEPS", "HELD_OUT_SEED", "REFERENCE_METHOD", "STUDY_VARIANTS", "TUNING_SEED", "all_methods",
-           "cells", "load_hparams", "normalised", "parse_budgets", "parse_methods", "read_bench", "reference_levels",
-           "run"]
+__all__ = ["EPISODE_LENGTHS", "GREEDY_STEPS", "HELD_OUT_SEED", "REFERENCE_METHOD", "STD_FACTORS", "STEP_FACTORS",
+           "STUDY_VARIANTS", "TUNED_STEP", "TUNING_SEED", "all_methods", "cells", "choose", "load_hparams",
+           "normalised", "parse_budgets", "parse_methods", "read_bench", "reference_levels", "run", "tune",
+           "tune_cells", "tuning_grid"]

@@ -13,6 +13,7 @@ the sweep, or ``--report DIR``) likewise.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import os
@@ -144,6 +145,9 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--num-cpus", type=_positive_int, default=None, help="CPUs of the local Ray")
     bench.add_argument("--retries", type=_non_negative_int, default=2)
     bench.add_argument("--quiet", action="store_true", help="no progress bar")
+    bench.add_argument("--tune", action="store_true",
+                       help="run the equal-budget tuning instead (nine grid points per method, --seeds trials each on "
+                            "the tuning seed, one --budget) and write the chosen table to OUT/hparams.json")
     bench.add_argument("--report", type=Path, metavar="DIR", help="write the report of the bench in DIR instead")
     bench.add_argument("--doc", type=Path, help="with --report: the markdown file (default docs/LEADERBOARD.md)")
     bench.add_argument("--figures", type=Path, help="with --report: figure folder (default figures/leaderboard "
@@ -303,8 +307,8 @@ def _bench(args) -> int:
                                           ("--hparams", args.hparams), ("--address", args.address),
                                           ("--num-cpus", args.num_cpus)) if value is not None]
     if args.report is not None:
-        if run_flags:
-            raise UsageError(f"bench: --report reads a finished bench; drop {', '.join(run_flags)}")
+        if run_flags or args.tune:
+            raise UsageError(f"bench: --report reads a finished bench; drop {', '.join(run_flags or ['--tune'])}")
         from npgpe import leaderboard
 
         try:
@@ -326,10 +330,12 @@ def _bench(args) -> int:
                if value is None]
     if missing:
         raise UsageError(f"bench: {', '.join(missing)} required (or --report DIR)")
+    if args.tune and args.hparams is not None:
+        raise UsageError("bench: --tune centres its grid on the registered defaults; it takes no --hparams")
     try:
-        report = bench.run(args.tasks, args.methods, args.budget, args.seeds, args.out, hparams_file=args.hparams,
-                           address=args.address, num_cpus=args.num_cpus, retries=args.retries,
-                           progress=not args.quiet and sys.stderr.isatty())
+        run = bench.tune if args.tune else functools.partial(bench.run, hparams_file=args.hparams)
+        report = run(args.tasks, args.methods, args.budget, args.seeds, args.out, address=args.address,
+                     num_cpus=args.num_cpus, retries=args.retries, progress=not args.quiet and sys.stderr.isatty())
     except ValueError as error:
         raise UsageError(f"bench: {error}") from None
     except OSError as error:
@@ -342,6 +348,10 @@ def _bench(args) -> int:
         return 128 + getattr(stop, "signum", signal.SIGINT)
     from npgpe import sweep
 
+    if "table" in report:
+        print(bench.format_choice(report["table"]))
+        print(f"bench: the chosen hyper-parameters are in {args.out / bench.TUNE_FILE} (pass it as --hparams)",
+              file=sys.stderr)
     print(sweep.final_line(report).replace("sweep:", "bench:", 1), file=sys.stderr)
     return 1 if report["failed"] else 0
 

@@ -122,6 +122,64 @@ def test_report_tables_figures_and_kept_text(bench_dir, tmp_path):
     assert doc.read_text() == text and text.count(leaderboard.BEGIN) == 1
 
 
+def test_tuning_grid_is_nine_points_around_the_registered_defaults():
+    from npgpe.learners import default_hparams
+
+    for task in ("lqr", "crawler"):
+        for method in bench.all_methods():
+            grid = bench.tuning_grid(method, task)
+            defaults = default_hparams(method, task)
+            assert len(grid) == 9 and len({json.dumps(p, sort_keys=True) for p in grid}) == 9, (task, method)
+            assert all(p.keys() == grid[0].keys() for p in grid)
+            centre = grid[4]  # the middle point of the 3 × 3 grid is the default
+            assert all(centre[k] == pytest.approx(defaults[k], rel=1e-3) for k in centre), (task, method, centre)
+            step = "alpha" if "alpha" in centre else bench.TUNED_STEP[method]
+            assert sorted(p[step] / defaults[step] for p in grid)[::3] == \
+                pytest.approx([10 ** -0.5, 1, 10 ** 0.5], rel=1e-3)
+            other = ({p["horizon"] for p in grid} if "horizon" in centre
+                     else {round(p["init_std"] / defaults["init_std"], 3) for p in grid})
+            assert other == ({50, 100, 200} if "horizon" in centre else {0.5, 1.0, 2.0})
+
+
+def _tuning_row(task, agent, final, hparams, status="done", diverged=False):
+    return {"task": task, "agent": agent, "status": status, "diverged": diverged, "final_average_reward": final,
+            "hparams": json.dumps({**hparams, "beta": 0.9})}
+
+
+def test_the_choice_is_the_best_finite_point_and_never_a_diverged_one(tmp_path):
+    grid = bench.tuning_grid("npg-w", "lqr")
+    rows = [_tuning_row("lqr", "npg-w", -1.0 - i, p) for i, p in enumerate(grid)]
+    rows[5]["final_average_reward"], rows[5]["diverged"] = 5.0, True  # the best number, from a diverged run
+    rows[7]["final_average_reward"] = -0.5  # the best finite, undiverged point
+    rows[2]["status"], rows[2]["final_average_reward"] = "failed", float("nan")
+    episodic = [_tuning_row("lqr", "ars", float("nan"), p, diverged=True) for p in bench.tuning_grid("ars", "lqr")]
+    table = bench.choose(rows + episodic, budget=500, trials=2)
+    entry = table["tasks"]["lqr"]["npg-w"]
+    assert entry["hparams"] == grid[7] and entry["tuning_final_average_reward"] == -0.5  # "beta" left out
+    assert len(entry["grid"]) == 9 and entry["grid"][json.dumps(grid[2], sort_keys=True)] is None
+    assert table["tasks"]["lqr"]["ars"]["hparams"] == {}  # nothing eligible: the registered defaults
+    assert "diverged" in table["tasks"]["lqr"]["ars"]["source"]
+    (tmp_path / "table.json").write_text(json.dumps(table))
+    assert bench.load_hparams(tmp_path / "table.json") == {"lqr": {"npg-w": grid[7], "ars": {}}}
+
+
+def test_tune_writes_the_table_the_bench_reads(local_ray, tmp_path, capsys):
+    out = tmp_path / "tune"
+    argv = ["bench", "--tune", "--tasks", "lqr", "--methods", "npg-w", "--budget", "300", "--seeds", "2",
+            "--out", str(out), "--quiet"]
+    assert main(argv) == 0
+    rows = _rows(out)
+    assert len(rows) == 9 and {r["seed"] for r in rows} == {str(bench.TUNING_SEED)}
+    best = max(rows, key=lambda r: float(r["final_average_reward"]))
+    table = json.loads((out / bench.TUNE_FILE).read_text())
+    chosen = table["tasks"]["lqr"]["npg-w"]["hparams"]
+    assert chosen == {"alpha": float(best["alpha"]), "init_std": float(best["init_std"])}
+    assert str(out / bench.TUNE_FILE) in capsys.readouterr().err
+    assert bench.load_hparams(out / bench.TUNE_FILE) == {"lqr": {"npg-w": chosen}}
+    before = {p: p.stat().st_mtime_ns for p in out.glob("cells/*/result.json")}
+    assert main(argv) == 0 and {p: p.stat().st_mtime_ns for p in out.glob("cells/*/result.json")} == before
+
+
 def test_all_methods_and_seed_ranges():
     from npgpe.learners import learner_names
 
@@ -145,6 +203,10 @@ def test_all_methods_and_seed_ranges():
     (["--tasks", "lqr", "--methods", "npg-w", "--budget", "500", "--seeds", "2", "--label", "x"], "--label"),
     (["--report", "DIR", "--tasks", "lqr"], "--tasks"),
     (["--report", "DIR"], "no bench results"),
+    (["--tune", "--tasks", "lqr", "--methods", "npg-w", "--budget", "500,1000", "--seeds", "2"], "one --budget"),
+    (["--tune", "--tasks", "lqr", "--methods", "npg-w", "--budget", "500", "--seeds", "2", "--hparams", "t.json"],
+     "--hparams"),
+    (["--report", "DIR", "--tune"], "--tune"),
 ])
 def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, argv, named):
     out = tmp_path / "out"
