@@ -157,6 +157,11 @@ class _Generational(LearnerBase):
     (trial k's new distribution from the fitness (P,) of its candidates; returns the changed state
     arrays' rows), ``_mean(k)``, ``_theta(k)`` (θ: the mean first, then what sets the exploration)
     and ``_scale_of(θ)`` (√diag of the search covariance from θ, for the recorder).
+
+    ``scale_powers`` names the hyper-parameters that carry the scale of the parameter space, each with
+    the power of s it goes with: with each multiplied by s^power and the fitness read at w/s, every
+    candidate is s times the candidate of the unscaled run (the update is equivariant under w → s·w;
+    tested). The leaderboard's pilot uses it to find the scale a task needs (tools/leaderboard_pilot.py).
     """
 
     # a subclass appends the arrays of its search distribution
@@ -316,6 +321,7 @@ class ARS(_Weights, _Generational):
     """
 
     name = "ars"
+    scale_powers = {"noise": 1, "step_size": 1}  # Δθ = α/(b σ_R) Σ (r⁺ − r⁻) δ with δ ~ N(0, I)
     Hparams = ARSHparams
     _STATE = _Generational._STATE + ("weights", "directions_drawn")
 
@@ -366,6 +372,7 @@ class PGPE(_MeanAndStd, _Generational):
     """
 
     name = "pgpe"
+    scale_powers = {"init_std": 1}  # Δμ ∝ ε and Δσ ∝ (ε² − σ²)/σ scale with σ
     Hparams = PGPEHparams
     _STATE = _Generational._STATE + ("mu", "sigma", "epsilon", "baseline", "best_fitness")
 
@@ -414,6 +421,7 @@ class SNES(_MeanAndStd, _Generational):
     """
 
     name = "snes"
+    scale_powers = {"init_std": 1}
     Hparams = NESHparams
     _STATE = _Generational._STATE + ("mu", "sigma", "samples")
 
@@ -518,6 +526,7 @@ class FiniteDifference(_Weights, _Generational):
     """
 
     name = "fd"
+    scale_powers = {"perturbation_std": 1, "step_size": 2}  # g_FD ∝ 1/s
     Hparams = FDHparams
     _STATE = _Generational._STATE + ("weights", "perturbations_drawn")
 
@@ -596,6 +605,7 @@ class CMAES(_Generational):
     """
 
     name = "cma-es"
+    scale_powers = {"init_std": 1}
     Hparams = CMAHparams
     diagonal = False
     variable_shape_state = ("strategy",)

@@ -69,6 +69,29 @@ def test_each_method_reaches_the_lqr_optimum_within_five_percent(name):
     assert np.median(shortfall) <= 0.05, learner.mean_params[:, 0]
 
 
+@pytest.mark.parametrize("name", NAMES)
+@pytest.mark.parametrize("s", [10.0, 0.1])
+def test_scaling_the_parameter_space_scales_every_candidate(name, s):
+    """With the hyper-parameters of ``scale_powers`` multiplied by s^power and the fitness read at w/s,
+    each candidate is s times the unscaled one (what tools/leaderboard_pilot.py relies on)."""
+    from npgpe.learners import default_hparams, learner_class
+
+    powers = learner_class(name).scale_powers
+    target = np.array([-1.0, 0.5, 2.0])
+    runs = []
+    for scale in (1.0, s):
+        hparams = {key: default_hparams(name)[key] * scale ** power for key, power in powers.items()}
+        learner = make_learner(name, ParameterSpace(3), generators([7, 8]), horizon=3, **hparams)
+        asked = []
+        for _ in range(600):
+            w = learner.ask()
+            asked.append(w / scale)
+            learner.tell(-((w / scale - target) ** 2).sum(axis=1))
+        assert learner.generations.min() > 10
+        runs.append(np.array(asked))
+    assert np.abs(runs[1] - runs[0]).max() < 1e-8 * np.abs(runs[0]).max(), name
+
+
 def test_fd_regression_recovers_a_linear_fitness_exactly():
     """For F(w) = c·w + d the regression of Peters & Schaal's eq. (11) is exact: one step is α c."""
     c = np.array([0.3, -1.2, 2.0])
