@@ -1,5 +1,5 @@
-"""Smoke tests of tools/bench_natural_gradient.py, tools/fig2_lqr.py, tools/noise_reward_growth.py, tools/lqr_methods.py
-and tools/nes_crosscheck.py at tiny sizes."""
+"""Smoke tests of tools/bench_natural_gradient.py, tools/fig2_lqr.py, tools/noise_reward_growth.py, tools/lqr_methods.py,
+tools/nes_crosscheck.py and tools/leaderboard_pilot.py at tiny sizes."""
 
 from __future__ import annotations
 
@@ -96,3 +96,16 @@ def test_crawler_plateau_tiny(tmp_path):
     rows = json.loads(out_json.read_text())["rows"]
     assert [r["sigma"] for r in rows] == [0.0, 1.0]
     assert abs(rows[0]["max"]) < 1e-9 and rows[0]["above_0.001"] == 0.0  # w = 0 holds the arm still
+
+
+def test_leaderboard_pilot_tiny(tmp_path):
+    out_json = tmp_path / "pilot.json"
+    _run("leaderboard_pilot.py", "--methods", "snes", "fd", "--scales", "1", "10", "--trials", "1", "--steps", "400",
+         "--processes", "1", "--out", str(out_json), "--sweep-dir", str(tmp_path / "cells"))
+    result = json.loads(out_json.read_text())
+    fd = {p["scale"]: p["hparams"] for p in result["results"]["fd"]}
+    assert fd[10.0]["perturbation_std"] == pytest.approx(10 * fd[1.0]["perturbation_std"])
+    assert fd[10.0]["step_size"] == pytest.approx(100 * fd[1.0]["step_size"])  # g_FD ∝ 1/s: α goes with s²
+    for method, points in result["results"].items():
+        best = max(points, key=lambda p: p["final_average_reward"])
+        assert result["chosen"][method] == {"scale": best["scale"], "hparams": best["hparams"]}
