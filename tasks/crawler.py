@@ -644,6 +644,16 @@ LEARNER_DEFAULTS = {
     # critic_ridge: at 1e-6 the compatible weights of the saturated sigmoid's vanishing features are
     # unregularised and ‖w‖ runs away (≈ 7000 by 100 000 steps) as the reward declines (docs/HORIZON.md)
     "nac-u": {"alpha": 15.81, "init_std": 0.1, "state_basis": "linear", "critic_ridge": 0.1},
+    # the episodic methods: the initial exploration spread of the scale pilot (tools/leaderboard_pilot.py,
+    # docs/results/leaderboard_pilot.json: of σ ∈ {0.5, 1.58, 5, 15.8}, 4 trials × 20 000 steps, seed 1000);
+    # the generic defaults sit on the crawler's plateau around w = 0 (docs/LEADERBOARD.md)
+    "ars": {"noise": 15.81, "step_size": 3.162},
+    "pgpe": {"init_std": 15.81},
+    "cma-es": {"init_std": 5.0},
+    "sep-cma-es": {"init_std": 5.0},
+    "snes": {"init_std": 5.0},
+    "xnes": {"init_std": 15.81},
+    "fd": {"perturbation_std": 0.5, "step_size": 0.0625},
 }
 #: Greedy reward per step of the best sigmoid-perceptron controller found by CMA-ES
 #: (tools/crawler_optimum.py, docs/results/crawler_optimum.json): 0.0781 m/step = 0.39 m/s.

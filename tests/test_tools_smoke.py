@@ -100,12 +100,14 @@ def test_crawler_plateau_tiny(tmp_path):
 
 def test_leaderboard_pilot_tiny(tmp_path):
     out_json = tmp_path / "pilot.json"
-    _run("leaderboard_pilot.py", "--methods", "snes", "fd", "--scales", "1", "10", "--trials", "1", "--steps", "400",
+    _run("leaderboard_pilot.py", "--methods", "snes", "fd", "--spreads", "0.2", "2", "--trials", "1", "--steps", "400",
          "--processes", "1", "--out", str(out_json), "--sweep-dir", str(tmp_path / "cells"))
     result = json.loads(out_json.read_text())
-    fd = {p["scale"]: p["hparams"] for p in result["results"]["fd"]}
-    assert fd[10.0]["perturbation_std"] == pytest.approx(10 * fd[1.0]["perturbation_std"])
-    assert fd[10.0]["step_size"] == pytest.approx(100 * fd[1.0]["step_size"])  # g_FD ∝ 1/s: α goes with s²
+    fd = [p["hparams"] for p in result["results"]["fd"]]  # generic perturbation std 0.2: s = 1 and 10
+    assert [p["perturbation_std"] for p in fd] == pytest.approx([0.2, 2.0])
+    assert fd[1]["step_size"] == pytest.approx(100 * fd[0]["step_size"])  # g_FD ∝ 1/s: α goes with s²
+    assert [p["hparams"]["init_std"] for p in result["results"]["snes"]] == pytest.approx([0.2, 2.0])
     for method, points in result["results"].items():
         best = max(points, key=lambda p: p["final_average_reward"])
-        assert result["chosen"][method] == {"scale": best["scale"], "hparams": best["hparams"]}
+        assert result["chosen"][method] == {"scale": best["scale"], "spread": best["spread"],
+                                            "hparams": best["hparams"]}
