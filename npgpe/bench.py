@@ -270,7 +270,7 @@ def reference_levels(task: str, seed: int = HELD_OUT_SEED, rows: int = 16) -> tu
     return low, float(reference["empirical_optimum"])
 
 
-def read_bench(out: str | os.PathLike) -> dict[str, Any]:
+def _read_one(out: str | os.PathLike) -> dict[str, Any]:
     """The bench's finished cells: {(task, budget, method): {"final", "greedy" (runs,), "curve" (runs,
     windows), "steps" (windows,), "diverged", "hparams"}} and the bench's spec; ValueError when ``out``
     holds no bench."""
@@ -303,6 +303,39 @@ def read_bench(out: str | os.PathLike) -> dict[str, Any]:
                       "diverged": bool(result["diverged"] or result["invalid_physics"]),
                       "hparams": result["hparams"]}
     return {"cells": found, "failed": failed, "spec": spec}
+
+
+def read_bench(out: str | os.PathLike | list) -> dict[str, Any]:
+    """The finished cells of one bench directory, or of several read as one (e.g. ``npgpe bench``'s and
+    tools/sb3_baselines.py's ``--bench``): {(task, budget, method): {"final", "greedy" (runs,), "curve"
+    (runs, windows), "steps" (windows,), "diverged", "hparams"}}, the failed cells and the merged spec;
+    ValueError when a directory holds no bench, when two hold the same cell, or when they were scored
+    differently (held-out seed, greedy steps)."""
+    outs = [out] if isinstance(out, (str, os.PathLike)) else list(out)
+    if not outs:
+        raise ValueError("--report needs a bench directory")
+    parts = [_read_one(o) for o in outs]
+    cells, failed = {}, []
+    spec: dict[str, Any] = {"tasks": [], "methods": [], "budgets": [], "runs": [], "hparams": {}, "invocations": []}
+    for o, part in zip(outs, parts):
+        twice = sorted(set(cells) & set(part["cells"]))
+        if twice:
+            raise ValueError(f"--report: {o} holds cells another directory holds too: "
+                             + ", ".join(f"{t}/{m} at {b}" for t, b, m in twice))
+        cells.update(part["cells"])
+        failed += part["failed"]
+        theirs = part["spec"]
+        for key in ("seed", "greedy_steps"):
+            if spec.setdefault(key, theirs.get(key)) != theirs.get(key):
+                raise ValueError(f"--report: {o} was scored with {key} {theirs.get(key)}, the others with {spec[key]}")
+        for key in ("tasks", "methods", "budgets"):
+            spec[key] += [v for v in theirs.get(key, []) if v not in spec[key]]
+        spec["runs"].append(theirs.get("runs"))
+        for task, methods in theirs.get("hparams", {}).items():
+            spec["hparams"].setdefault(task, {}).update(methods)
+        spec["invocations"] += theirs.get("invocations", [])
+    spec["runs"] = spec["runs"][0] if len(set(spec["runs"])) == 1 else "/".join(map(str, spec["runs"]))
+    return {"cells": cells, "failed": failed, "spec": spec}
 
 
 def normalised(values: np.ndarray, low: float, optimum: float) -> np.ndarray:

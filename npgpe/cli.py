@@ -148,7 +148,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--tune", action="store_true",
                        help="run the equal-budget tuning instead (nine grid points per method, --seeds trials each on "
                             "the tuning seed, one --budget) and write the chosen table to OUT/hparams.json")
-    bench.add_argument("--report", type=Path, metavar="DIR", help="write the report of the bench in DIR instead")
+    bench.add_argument("--report", type=Path, nargs="+", metavar="DIR",
+                       help="write the report of the bench in DIR instead (several DIRs: read as one bench)")
     bench.add_argument("--doc", type=Path, help="with --report: the markdown file (default docs/LEADERBOARD.md)")
     bench.add_argument("--figures", type=Path, help="with --report: figure folder (default figures/leaderboard "
                                                    "beside the doc)")

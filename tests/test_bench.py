@@ -229,3 +229,23 @@ def test_bad_hparams_table_is_refused(tmp_path, capsys):
         err = capsys.readouterr().err
         assert len(err.strip().splitlines()) == 1 and named in err, err
         assert not (tmp_path / "out").exists()
+
+
+def test_several_bench_directories_report_as_one(bench_dir, tmp_path, capsys):
+    other = tmp_path / "other"
+    assert main([*ARGV[:4], "npg-w-diag", *ARGV[5:], "--out", str(other)]) == 0
+    merged = bench.read_bench([bench_dir, other])
+    assert sorted(k[2] for k in merged["cells"]) == ["npg-u", "npg-w", "npg-w-diag"]
+    assert merged["spec"]["methods"] == ["npg-w", "npg-u", "npg-w-diag"] and merged["spec"]["runs"] == 4
+    assert len(merged["spec"]["invocations"]) == len(bench.read_bench(bench_dir)["spec"]["invocations"]) + 1
+    doc = tmp_path / "LEADERBOARD.md"
+    assert main(["bench", "--report", str(bench_dir), str(other), "--doc", str(doc), "--reps", "50"]) == 0
+    assert all(f"| {m} |" in doc.read_text() for m in ("npg-w", "npg-u", "npg-w-diag"))
+    capsys.readouterr()
+    assert main(["bench", "--report", str(bench_dir), str(bench_dir), "--doc", str(doc)]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "holds cells another directory holds too" in err
+    spec = json.loads((other / bench.BENCH_FILE).read_text())
+    (other / bench.BENCH_FILE).write_text(json.dumps({**spec, "greedy_steps": 7}))
+    assert main(["bench", "--report", str(bench_dir), str(other), "--doc", str(doc)]) == 2
+    assert "greedy_steps 7" in capsys.readouterr().err

@@ -168,3 +168,43 @@ def test_greedy_rollout_counts_actions_clipped_to_the_bounds():
             assert at_bounds == expected, mean
             # a constant action holds both servos still: the robot settles and barely moves
             assert abs(score) < 0.01
+
+
+def _bench_tool(out: Path, *extra: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(ROOT / "tools" / "sb3_baselines.py"), "--tasks", "lqr", "--algos",
+                           "ppo", "--steps", "300", "--bench", str(out), "--runs", "2", "--hparams", "n_steps=64",
+                           "batch_size=32", "n_epochs=1", *extra], cwd=ROOT, capture_output=True, text=True,
+                          timeout=300)
+
+
+def test_sb3_bench_runs_follow_the_protocol_and_join_the_report(tmp_path):
+    from npgpe import bench
+    from npgpe.cli import main
+
+    out = tmp_path / "sb3"
+    assert _bench_tool(out).returncode == 0
+    cell = out / "cells" / f"lqr-ppo-seed{bench.HELD_OUT_SEED}-300"
+    result = json.loads((cell / "result.json").read_text())
+    with np.load(cell / "curves.npz") as curves:
+        curve, steps = curves["window_reward"], curves["steps"]
+    assert curve.shape == (2, 100) and list(steps[:2]) == [3, 6] and steps[-1] == 300
+    # the last 10 % of 300 steps are the last 10 windows of 3 steps
+    assert result["final_average_reward_per_trial"] == pytest.approx(curve[:, -10:].mean(axis=1), rel=1e-12)
+    assert result["greedy_steps"] == bench.GREEDY_STEPS and len(set(result["sb3_seeds"])) == 2
+    assert all(taken >= 300 for taken in result["agent_steps_taken"])
+
+    again = tmp_path / "again"  # the same seeds from SeedSequence(HELD_OUT_SEED): the same numbers
+    assert _bench_tool(again).returncode == 0
+    assert json.loads((again / cell.relative_to(out) / "result.json").read_text())["greedy_average_reward_per_trial"] \
+        == result["greedy_average_reward_per_trial"]
+    stamp = (cell / "result.json").stat().st_mtime_ns
+    assert _bench_tool(out).returncode == 0 and (cell / "result.json").stat().st_mtime_ns == stamp  # not rerun
+
+    ours = tmp_path / "npgpe"
+    assert main(["bench", "--tasks", "lqr", "--methods", "npg-w", "--budget", "300", "--seeds", "2", "--out",
+                 str(ours), "--quiet", "--num-cpus", "1"]) == 0
+    doc = tmp_path / "LEADERBOARD.md"
+    assert main(["bench", "--report", str(ours), str(out), "--doc", str(doc), "--reps", "50"]) == 0
+    text = doc.read_text()
+    assert "| ppo |" in text and "| npg-w |" in text
+    assert main(["bench", "--report", str(out), str(again), "--doc", str(doc), "--reps", "50"]) == 2  # twice

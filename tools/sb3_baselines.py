@@ -13,6 +13,14 @@ task's randomness drawn from the seed's evaluation stream (``npgpe.runner.trial_
 here is SB3's deterministic action (the mean of PPO's Gaussian, SAC's squashed mean), since a PPO or SAC
 policy is a neural network, not the paper's controller ψ(s, w). Writes one JSON with every cell.
 
+``--bench DIR --runs N`` runs the leaderboard's protocol instead (docs/LEADERBOARD.md) and writes a bench
+directory that ``npgpe bench --report BENCH DIR`` reads beside the other methods': run k of N is seeded
+from the k-th child of ``SeedSequence(npgpe.bench.HELD_OUT_SEED)``, as trial k of a bench cell; the
+episode is the whole budget (``max_episode_steps`` = ``--steps``: the robot is never reset, as for every
+method); *final* is the mean training reward over the last 10 % of the budget's agent steps and *greedy*
+the deterministic policy over ``npgpe.bench.GREEDY_STEPS`` steps from the initial state with trial k's
+evaluation stream; the learning curve is the training reward per window of steps / 100.
+
 ``--record PATH`` writes the training of each cell to a rerun recording (``npgpe.sb3.RecordingCallback``:
 the joint, reward and 3-D streams of an NPGPE run), ``npgpe replay PATH`` opens it: PATH itself for one
 cell, else ``<stem>-<task>-<algo>-seed<seed>.rrd`` beside it for each.
@@ -31,18 +39,18 @@ import gymnasium as gym
 import numpy as np
 
 import tasks
-from npgpe import envs
+from npgpe import bench, envs
 from npgpe.runner import trial_generators
 
 ALGORITHMS = ("ppo", "sac")
 
 
-def greedy_rollout(model, task: str, seed: int, steps: int | None = None) -> tuple[float, float]:
+def greedy_rollout(model, task: str, seed: int, steps: int | None = None, rngs=None) -> tuple[float, float]:
     """(mean reward per step, fraction of action components at the action space's bounds) of SB3 ``model``'s
     deterministic policy from the initial state (see above). SB3's ``predict`` clips a Gaussian policy's
     action to the bounds, so the fraction says how bang-bang the greedy policy is."""
     steps = tasks.get(task).greedy_steps if steps is None else steps
-    batch = tasks.make_trials(task, trial_generators(seed, [0], 1)["eval"])
+    batch = tasks.make_trials(task, rngs if rngs is not None else trial_generators(seed, [0], 1)["eval"])
     low, high = model.action_space.low, model.action_space.high
     total, at_bounds = 0.0, 0
     for _ in range(steps):
@@ -89,6 +97,113 @@ def train_cell(task: str, algorithm: str, seed: int, steps: int, hparams: dict, 
     return cell
 
 
+def _reward_logger(steps: int):
+    """A callback keeping the training reward of each of the first ``steps`` agent steps (one env)."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class RewardLog(BaseCallback):
+        def __init__(self):
+            super().__init__()
+            self.rewards, self.taken = np.zeros(steps), 0
+
+        def _on_step(self) -> bool:
+            if self.taken < steps:
+                self.rewards[self.taken] = float(np.asarray(self.locals["rewards"]).ravel()[0])
+            self.taken += 1
+            return True
+
+    return RewardLog()
+
+
+def bench_run(task: str, algorithm: str, k: int, runs: int, steps: int, hparams: dict,
+              torch_threads: int = 1) -> dict:
+    """Run k of ``runs`` under the leaderboard's protocol (module docstring): final, greedy, window curve."""
+    import stable_baselines3
+    import torch
+
+    torch.set_num_threads(torch_threads)
+    child = np.random.SeedSequence(bench.HELD_OUT_SEED).spawn(runs)[k]
+    seed = int(child.generate_state(1)[0] % 2 ** 31)
+    cls = {"ppo": stable_baselines3.PPO, "sac": stable_baselines3.SAC}[algorithm]
+    env = gym.make(envs.env_id(task), max_episode_steps=steps)
+    started = time.perf_counter()
+    model = cls("MlpPolicy", env, seed=seed, device="cpu", verbose=0, **hparams)
+    log = _reward_logger(steps)
+    model.learn(total_timesteps=steps, callback=log)
+    trained = time.perf_counter() - started
+    env.close()
+    if log.taken < steps:
+        raise RuntimeError(f"{algorithm} took {log.taken} agent steps, fewer than the budget {steps}")
+    greedy, _ = greedy_rollout(model, task, seed, bench.GREEDY_STEPS,
+                               rngs=trial_generators(bench.HELD_OUT_SEED, [k], runs)["eval"])
+    window = max(1, steps // 100)  # the runner's default window
+    starts = np.arange(0, steps, window)
+    ends = np.minimum(starts + window, steps)
+    curve = np.array([log.rewards[a:b].mean() for a, b in zip(starts, ends)])
+    tail = steps - max(1, steps // 10)
+    return {"final": float(log.rewards[tail:].mean()), "greedy": greedy, "curve": curve, "steps": ends,
+            "sb3_seed": seed, "agent_steps_taken": int(model.num_timesteps), "train_seconds": trained}
+
+
+def write_bench_cell(out: Path, task: str, algorithm: str, steps: int, runs: list[dict], hparams: dict) -> dict:
+    """``out``/cells/TASK-ALGO-seedS-bench/ (result.json, curves.npz) and its results.csv row."""
+    import csv
+
+    name = f"{task}-{algorithm}-seed{bench.HELD_OUT_SEED}-{steps}"
+    cell = out / "cells" / name
+    cell.mkdir(parents=True, exist_ok=True)
+    final = [r["final"] for r in runs]
+    greedy = [r["greedy"] for r in runs]
+    result = {"task": task, "agent": algorithm, "steps": steps, "trials": len(runs), "seed": bench.HELD_OUT_SEED,
+              "hparams": hparams, "final_average_reward": float(np.mean(final)),
+              "final_average_reward_per_trial": final, "greedy_average_reward": float(np.mean(greedy)),
+              "greedy_average_reward_per_trial": greedy, "greedy_steps": bench.GREEDY_STEPS, "diverged": False,
+              "invalid_physics": None, "sb3_seeds": [r["sb3_seed"] for r in runs],
+              "agent_steps_taken": [r["agent_steps_taken"] for r in runs],
+              "wall_seconds": float(sum(r["train_seconds"] for r in runs))}
+    (cell / "result.json").write_text(json.dumps(result, indent=1) + "\n")
+    np.savez(cell / "curves.npz", window_reward=np.array([r["curve"] for r in runs]), steps=runs[0]["steps"])
+    rows_file = out / "results.csv"
+    fields = ["task", "agent", "steps", "trials", "status", "reason", "final_average_reward",
+              "greedy_average_reward", "run_dir"]
+    rows = []
+    if rows_file.exists():
+        with open(rows_file, newline="") as handle:
+            rows = [r for r in csv.DictReader(handle) if r["run_dir"] != f"cells/{name}"]
+    rows.append({"task": task, "agent": algorithm, "steps": steps, "trials": len(runs), "status": "done",
+                 "reason": "", "final_average_reward": result["final_average_reward"],
+                 "greedy_average_reward": result["greedy_average_reward"], "run_dir": f"cells/{name}"})
+    with open(rows_file, "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=fields, lineterminator="\n")
+        writer.writeheader()
+        writer.writerows(rows)
+    return result
+
+
+def stored_cell(out: Path, task: str, algorithm: str, steps: int, runs: int, hparams: dict) -> dict | None:
+    """The result of that cell when ``out`` holds it finished with the same runs and hyper-parameters."""
+    try:
+        result = json.loads((out / "cells" / f"{task}-{algorithm}-seed{bench.HELD_OUT_SEED}-{steps}"
+                             / "result.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return result if result.get("trials") == runs and result.get("hparams") == hparams else None
+
+
+def write_bench_spec(out: Path, runs: int, hparams: dict, invocations: list) -> None:
+    import csv
+
+    with open(out / "results.csv", newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    spec = {"tasks": list(dict.fromkeys(r["task"] for r in rows)),
+            "methods": list(dict.fromkeys(r["agent"] for r in rows)),
+            "budgets": sorted({int(r["steps"]) for r in rows}), "runs": runs, "seed": bench.HELD_OUT_SEED,
+            "greedy_steps": bench.GREEDY_STEPS,
+            "hparams": {r["task"]: {r["agent"]: hparams} for r in rows} if hparams else {},
+            "invocations": invocations}
+    (out / bench.BENCH_FILE).write_text(json.dumps(spec, indent=1) + "\n")
+
+
 def recording_path(record: Path, task: str, algorithm: str, seed: int, cells: int) -> Path:
     """``record`` for a single cell, else one file per cell beside it."""
     if cells == 1:
@@ -116,6 +231,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--torch-threads", type=int, default=1, help="torch's CPU threads per run")
     parser.add_argument("--json", type=Path, default=Path("docs/results/sb3_baselines.json"))
     parser.add_argument("--record", type=Path, metavar="PATH", help="rerun recording(s) of the training (.rrd)")
+    parser.add_argument("--bench", type=Path, metavar="DIR", help="the leaderboard's protocol, into this bench directory")
+    parser.add_argument("--runs", type=int, default=20, help="with --bench: runs per task and algorithm")
     args = parser.parse_args(argv)
     for name in args.tasks:
         if name not in tasks.names():
@@ -139,6 +256,25 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: --record must name an .rrd file, got {args.record}", file=sys.stderr)
         return 2
     hparams = dict(args.hparams)
+    if args.bench is not None:
+        if args.record is not None or args.runs < 1:
+            print("error: --bench takes a positive --runs and no --record", file=sys.stderr)
+            return 2
+        started = time.perf_counter()
+        spec_file = args.bench / bench.BENCH_FILE
+        before = json.loads(spec_file.read_text()).get("invocations", []) if spec_file.exists() else []
+        for task in args.tasks:
+            for algorithm in args.algos:
+                result = stored_cell(args.bench, task, algorithm, args.steps, args.runs, hparams)
+                if result is None:  # a finished cell is not rerun
+                    runs = [bench_run(task, algorithm, k, args.runs, args.steps, hparams, args.torch_threads)
+                            for k in range(args.runs)]
+                    result = write_bench_cell(args.bench, task, algorithm, args.steps, runs, hparams)
+                print(f"{task:>8} {algorithm}: final {result['final_average_reward']:+.5f}, greedy "
+                      f"{result['greedy_average_reward']:+.5f} per step over {args.runs} runs, {args.steps} steps")
+                write_bench_spec(args.bench, args.runs, hparams,
+                                 [*before, {"wall_seconds": time.perf_counter() - started, "tool": "sb3_baselines.py"}])
+        return 0
     n_cells = len(args.tasks) * len(args.algos) * len(args.seeds)
     cells = []
     for task in args.tasks:
