@@ -257,10 +257,16 @@ class TaskEnv(gym.Env):
             return self._renderer.render(self.physics.data.ptr)
         if self.render_mode == "human":
             if self._viewer is None:
+                import threading
+
                 import mujoco.viewer
 
+                before = set(threading.enumerate())
                 self._viewer = mujoco.viewer.launch_passive(self.physics.model.ptr, self.physics.data.ptr,
                                                             show_left_ui=False, show_right_ui=False)
+                # the viewer's window lives in a daemon thread: close() waits for it, since a window torn
+                # down by the interpreter's exit crashes in GLFW (a segmentation fault, exit 139)
+                self._viewer_threads = [t for t in threading.enumerate() if t not in before]
             self._viewer.sync()
         return None
 
@@ -270,6 +276,8 @@ class TaskEnv(gym.Env):
             self._renderer = None
         if self._viewer is not None:
             self._viewer.close()
+            for thread in self._viewer_threads:
+                thread.join(timeout=10)
             self._viewer = None
 
 

@@ -174,6 +174,34 @@ def test_human_mode_without_a_display_says_so(monkeypatch):
         gym.make(IDS["crawler"], render_mode="human")
 
 
+HUMAN_SCRIPT = """
+import gymnasium as gym, numpy as np, npgpe
+env = gym.make("npgpe/Crawler-v0", render_mode="human")
+env.reset(seed=0)
+for _ in range(10):
+    env.step(np.array([1.0, 0.0], np.float32))
+viewer = env.unwrapped._viewer
+print("window open:", viewer.is_running())
+env.close()
+print("window closed:", not viewer.is_running())
+"""
+
+
+def test_human_mode_opens_a_window_on_a_display_and_exits_cleanly():
+    """A real X display (Xvfb): reset opens MuJoCo's viewer window, steps keep it running, close() shuts it
+    and the interpreter exits with 0 (a window left to the exit crashes in GLFW with a segfault)."""
+    import shutil
+    import subprocess
+    import sys
+
+    if shutil.which("xvfb-run") is None:
+        pytest.skip("xvfb-run is not installed (Debian: apt-get install xvfb)")
+    done = subprocess.run(["xvfb-run", "-a", "-s", "-screen 0 640x480x24", sys.executable, "-c", HUMAN_SCRIPT],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, (done.returncode, done.stderr[-2000:])
+    assert done.stdout.splitlines() == ["window open: True", "window closed: True"]
+
+
 def test_record_video_writes_a_video(tmp_path, headless_gl):
     """gymnasium's RecordVideo films an episode: one frame at reset and one per step, at the control rate."""
     moviepy = pytest.importorskip("moviepy", reason="moviepy is not installed (pip install -e '.[video]')")
