@@ -334,7 +334,8 @@ def read_bench(out: str | os.PathLike | list) -> dict[str, Any]:
         for task, methods in theirs.get("hparams", {}).items():
             spec["hparams"].setdefault(task, {}).update(methods)
         spec["invocations"] += theirs.get("invocations", [])
-    spec["runs"] = spec["runs"][0] if len(set(spec["runs"])) == 1 else "/".join(map(str, spec["runs"]))
+    counts = sorted({r for r in spec["runs"] if r is not None}, reverse=True)
+    spec["runs"] = counts[0] if len(counts) == 1 else " or ".join(map(str, counts))  # each table's runs column
     return {"cells": cells, "failed": failed, "spec": spec}
 
 
