@@ -54,8 +54,10 @@ def test_cells_are_train_runs_on_the_held_out_seed(bench_dir, tmp_path):
     for row in rows:
         result = json.loads((bench_dir / row["run_dir"] / "result.json").read_text())
         assert result["greedy_steps"] == bench.GREEDY_STEPS
+        tuned = bench.load_hparams()["lqr"][row["agent"]]  # the table the bench reads by default
+        assert result["hparams"] | tuned == result["hparams"]
         alone = train(RunConfig(task="lqr", agent=row["agent"], steps=500, trials=4, seed=bench.HELD_OUT_SEED,
-                                greedy_steps=bench.GREEDY_STEPS), tmp_path / row["agent"])
+                                hparams=tuned, greedy_steps=bench.GREEDY_STEPS), tmp_path / row["agent"])
         assert result["final_average_reward_per_trial"] == list(alone["final_average_reward_per_trial"])
         assert result["greedy_average_reward_per_trial"] == list(alone["greedy_average_reward_per_trial"])
         assert len(set(result["final_average_reward_per_trial"])) == 4  # four distinct runs
