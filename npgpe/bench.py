@@ -188,20 +188,23 @@ def choose(rows: list[dict[str, Any]], budget: int, trials: int) -> dict[str, An
     for row in rows:
         groups.setdefault((row["task"], row["agent"]), []).append(row)
     for (task, method), members in groups.items():
+        swept = tuning_grid(method, task)[0].keys()
+
+        def point(row):  # the row's grid point: its swept values, out of all its hyper-parameters
+            return {k: v for k, v in json.loads(row["hparams"]).items() if k in swept}
+
         eligible = [r for r in members if r["status"] == "done" and not r["diverged"]
                     and np.isfinite(r["final_average_reward"])]
         entry: dict[str, Any]
         if eligible:
             best = max(eligible, key=lambda r: r["final_average_reward"])
-            point = {k: v for k, v in json.loads(best["hparams"]).items() if k in tuning_grid(method, task)[0]}
-            entry = {"hparams": point, "tuning_final_average_reward": float(best["final_average_reward"]),
+            entry = {"hparams": point(best), "tuning_final_average_reward": float(best["final_average_reward"]),
                      "source": f"npgpe bench --tune: best final average reward of {len(members)} grid points x "
                                f"{trials} trials x {budget} steps on seed {TUNING_SEED}"}
         else:
             entry = {"hparams": {}, "source": f"registered defaults: all {len(members)} tuning points diverged "
                                               f"or failed (seed {TUNING_SEED})"}
-        entry["grid"] = {json.dumps({k: v for k, v in json.loads(r["hparams"]).items()
-                                     if k in tuning_grid(method, task)[0]}, sort_keys=True):
+        entry["grid"] = {json.dumps(point(r), sort_keys=True):
                          (float(r["final_average_reward"]) if r["status"] == "done" else None) for r in members}
         table.setdefault(task, {})[method] = entry
     return {"description": "Hyper-parameters of the leaderboard's methods per task, chosen by `npgpe bench --tune` "
