@@ -25,6 +25,7 @@ from typing import Any
 EXIT_BAD_INPUT = 2
 EXIT_DIVERGED = 3
 EXIT_WRITE_FAILED = 74  # EX_IOERR, sysexits.h: an error while doing I/O on a file
+EXIT_WORKER_DIED = 75  # EX_TEMPFAIL, sysexits.h: a worker process was killed; --resume continues the run
 
 
 class UsageError(Exception):
@@ -199,7 +200,7 @@ def _config_from_args(args):
 
 def _train(args) -> int:
     from npgpe.api import train
-    from npgpe.runner import Interrupted
+    from npgpe.runner import Interrupted, WorkerDied
 
     out = args.out
     bar = None
@@ -230,6 +231,12 @@ def _train(args) -> int:
         print(f"error: cannot write {error.filename or out}: {error.strerror or error}; the files written before "
               f"are intact", file=sys.stderr)
         return EXIT_WRITE_FAILED
+    except WorkerDied as died:
+        if bar is not None:
+            bar.close()
+            bar = None
+        print(f"error: {out}: {died}", file=sys.stderr)
+        return EXIT_WORKER_DIED
     except Interrupted as stop:
         if bar is not None:
             bar.close()

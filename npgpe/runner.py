@@ -26,9 +26,11 @@ import json
 import math
 import multiprocessing
 import os
+import multiprocessing.connection
 import signal
 import threading
 import time
+import traceback
 import zipfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -46,6 +48,22 @@ CHECKPOINT_FORMAT = 2
 
 class CheckpointError(ValueError):
     """A checkpoint that cannot be used: the message names the file and what is wrong."""
+
+
+class WorkerDied(RuntimeError):
+    """A worker process ended without its result: killed (the out-of-memory killer's SIGKILL) or crashed."""
+
+    def __init__(self, trials, exitcode: int | None, run_dir=None):
+        how = (f"killed by {signal.Signals(-exitcode).name}" if exitcode is not None and exitcode < 0
+               else f"exit status {exitcode}")
+        if exitcode == -signal.SIGKILL:
+            how += ", perhaps by the out-of-memory killer"
+        trials = list(trials)
+        where = (f"the checkpoints in {Path(run_dir) / 'checkpoints'} hold the work done; continue with the same "
+                 f"arguments and --resume" if run_dir is not None else "nothing was checkpointed (no run directory)")
+        which = f"trial {trials[0]}" if len(trials) == 1 else f"trials {trials[0]}–{trials[-1]}"
+        super().__init__(f"the worker training {which} ended without its result ({how}); {where}")
+        self.trials, self.exitcode = trials, exitcode
 
 
 class Interrupted(Exception):
@@ -642,7 +660,25 @@ def _init_worker(counter):
     _STOP_SIGNALS = (signal.SIGINT, signal.SIGUSR1)
     for s in _STOP_SIGNALS:
         signal.signal(s, _request_stop)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # the parent's way to end a worker outright
     signal.pthread_sigmask(signal.SIG_UNBLOCK, [signal.SIGUSR1])  # blocked by the parent until now
+
+
+def _worker_main(send, counter, args) -> None:
+    """A worker process: one chunk, its result (or its exception) sent back through ``send``."""
+    _init_worker(counter)
+    try:
+        message = ("result", _worker(args))
+    except BaseException as error:  # noqa: BLE001 - every failure crosses to the parent
+        if not isinstance(error, (ValueError, OSError, KeyboardInterrupt)):
+            error.add_note("in the worker process:\n" + "".join(traceback.format_exception(error)).rstrip())
+        message = ("error", error)
+    try:
+        send.send(message)
+    except Exception as unpicklable:  # noqa: BLE001 - an exception that does not pickle goes as its text
+        send.send(("error", RuntimeError(f"{message[1]!r} (not picklable: {unpicklable})")))
+    finally:
+        send.close()
 
 
 def _forward_stop(signum, frame) -> None:
@@ -708,32 +744,74 @@ def run(config: RunConfig, run_dir: Path | None = None, resume: bool = False,
 
 
 def _run_pool(config: RunConfig, n_chunks: int, run_dir, resume: bool, progress):
-    """The chunks' results from a pool of forked workers, and the stop signal this process got (or None).
+    """The chunks' results from one forked worker process per chunk, and the stop signal this process
+    got (or None).
 
-    SIGUSR1 stays blocked while the workers start, so a forwarded stop waits for their handler."""
+    Each worker sends its result, or its exception, through its own pipe; the parent waits on the
+    pipes, so a worker that ends without sending (killed, e.g. by the out-of-memory killer) is seen
+    at once: the other workers are asked to checkpoint and stop (SIGUSR1), and :class:`WorkerDied`
+    is raised. A worker's exception stops the others the same way, then is raised here.
+    (A ``multiprocessing.Pool`` would wait for ever for a task whose worker was killed.) Fork, not
+    spawn: learners and tasks registered at run time carry over. SIGUSR1 stays blocked while the
+    workers start, so a forwarded stop waits for their handler."""
     global _stop_signal
     context = multiprocessing.get_context("fork")
     counter = context.Value("q", 0)
     _stop_signal = None
+    workers: list[tuple[multiprocessing.process.BaseProcess, Any]] = []
     signal.pthread_sigmask(signal.SIG_BLOCK, [signal.SIGUSR1])
     try:
-        pool = context.Pool(n_chunks, _init_worker, (counter,))
+        for chunk in range(n_chunks):
+            receive, send = context.Pipe(duplex=False)
+            process = context.Process(target=_worker_main, daemon=True, name=f"npgpe-chunk-{chunk}",
+                                      args=(send, counter, (config, chunk, run_dir, resume, progress is not None)))
+            process.start()
+            send.close()  # the worker's end; closed here before the next fork so that EOF means "ended"
+            workers.append((process, receive))
     finally:
         signal.pthread_sigmask(signal.SIG_UNBLOCK, [signal.SIGUSR1])
     forwarding = threading.current_thread() is threading.main_thread() and run_dir is not None
     previous = {s: signal.signal(s, _forward_stop) for s in _STOP_SIGNALS} if forwarding else {}
+    parts: list[dict | None] = [None] * n_chunks
+    failure: BaseException | None = None
+    waited = False
     try:
-        with pool:
-            pending = pool.map_async(_worker, [(config, c, run_dir, resume, progress is not None)
-                                               for c in range(n_chunks)])
-            seen = 0
-            while not pending.ready():
-                pending.wait(0.2)
-                if progress is not None and counter.value > seen:
-                    progress(counter.value - seen, float("nan"))
-                    seen = counter.value
-            parts = pending.get()
+        waiting = {receive: chunk for chunk, (_, receive) in enumerate(workers)}
+        seen = 0
+        while waiting:
+            for receive in multiprocessing.connection.wait(list(waiting), timeout=0.2):
+                chunk = waiting.pop(receive)
+                try:
+                    kind, value = receive.recv()
+                except EOFError:  # the process ended without a word
+                    process = workers[chunk][0]
+                    process.join()
+                    kind, value = "error", WorkerDied(config.chunks()[chunk], process.exitcode, run_dir)
+                if kind == "result":
+                    parts[chunk] = value
+                    continue
+                if failure is None:
+                    failure = value
+                    _stop_workers(p for p, receive in workers if receive in waiting)
+            if progress is not None and counter.value > seen:
+                progress(counter.value - seen, float("nan"))
+                seen = counter.value
+        waited = True
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
+        for process, receive in workers:
+            receive.close()
+            if not waited and process.is_alive():  # this process is leaving on an exception of its own
+                process.terminate()
+            process.join()
+    if failure is not None:
+        raise failure
     return parts, _stop_signal
+
+
+def _stop_workers(processes) -> None:
+    """Ask workers to checkpoint after their current step and return (their SIGUSR1 handler)."""
+    for process in processes:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(process.pid, signal.SIGUSR1)

@@ -400,3 +400,33 @@ def test_a_signal_checkpoints_and_resume_loses_no_work(tmp_path, uninterrupted, 
     assert not (out / "result.json").exists()
     assert _train(out, *args, "--resume") == 0
     _assert_same_run(out, uninterrupted)
+
+
+# ----------------------------------------------------------------------------- 6. a worker killed
+def test_a_killed_worker_ends_the_run_with_its_checkpoints_and_resume_loses_no_work(tmp_path):
+    """SIGKILL to one worker process (as the out-of-memory killer sends): the run ends at once with one
+    line naming the trials and exit 75, the other worker checkpoints and stops, and --resume ends with the
+    uninterrupted run's bytes. (A multiprocessing.Pool would wait for ever for the lost task.)"""
+    psutil = pytest.importorskip("psutil")
+    out = tmp_path / "run"
+    args = [*CRAWLER, "--steps", "8000", "--workers", "2", "--checkpoint-every", "100"]
+    assert _train(tmp_path / "uninterrupted", *args[:-4], "--workers", "1") == 0
+    proc = subprocess.Popen([*CLI, "train", "--quiet", "--out", str(out), *args, "--record"],
+                            stderr=subprocess.PIPE, text=True)
+    checkpoints = [out / "checkpoints" / f"chunk-{c}.npz" for c in (0, 1)]
+    deadline = time.monotonic() + 60
+    while not all(p.exists() for p in checkpoints) and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    workers = psutil.Process(proc.pid).children()
+    assert len(workers) == 2 and proc.poll() is None
+    workers[0].send_signal(signal.SIGKILL)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 75, err
+    line = _one_line(err)
+    assert "ended without its result (killed by SIGKILL" in line and "--resume" in line
+    assert "trials 0–0" not in line and ("trial 0 " in line or "trial 1 " in line)
+    steps = [_checkpoint_step(p) for p in checkpoints]
+    assert all(0 < s < 8000 for s in steps) and not (out / "result.json").exists()
+    assert not any(w.is_running() and w.status() != psutil.STATUS_ZOMBIE for w in workers)
+    assert _train(out, *args, "--resume") == 0
+    _assert_same_run(out, tmp_path / "uninterrupted")
