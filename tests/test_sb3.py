@@ -208,3 +208,36 @@ def test_sb3_bench_runs_follow_the_protocol_and_join_the_report(tmp_path):
     text = doc.read_text()
     assert "| ppo |" in text and "| npg-w |" in text
     assert main(["bench", "--report", str(out), str(again), "--doc", str(doc), "--reps", "50"]) == 2  # twice
+
+
+def test_sb3_learning_rate_tuning_chooses_the_best_cell_and_the_bench_uses_it(tmp_path):
+    """--tune: nine learning rates around SB3's 3e-4, each a cell of the tuning seed; the table names the rate
+    whose cell has the best mean final reward (read here from the cells' own files); --bench --tuned runs it."""
+    from npgpe import bench
+
+    tune_dir = tmp_path / "tune"
+    tiny = ["--hparams", "n_steps=64", "batch_size=32", "n_epochs=1"]
+    args = [sys.executable, str(ROOT / "tools" / "sb3_baselines.py"), "--tasks", "lqr", "--algos", "ppo",
+            "--steps", "300", "--runs", "2"]
+    assert subprocess.run([*args, "--tune", str(tune_dir), *tiny], cwd=ROOT, timeout=600).returncode == 0
+    cells = sorted((tune_dir / "cells").glob(f"lqr-ppo-lr*-seed{bench.TUNING_SEED}-300"))
+    finals = {json.loads((c / "result.json").read_text())["hparams"]["learning_rate"]:
+              json.loads((c / "result.json").read_text())["final_average_reward"] for c in cells}
+    assert len(finals) == 9 and min(finals) == pytest.approx(3e-5) and max(finals) == pytest.approx(3e-3)
+    table = json.loads((tune_dir / "hparams.json").read_text())
+    chosen = table["tasks"]["lqr"]["ppo"]["hparams"]
+    assert chosen["learning_rate"] == max(finals, key=finals.get) and chosen["n_steps"] == 64
+
+    stamps = [(c / "result.json").stat().st_mtime_ns for c in cells]
+    assert subprocess.run([*args, "--tune", str(tune_dir), *tiny], cwd=ROOT, timeout=600).returncode == 0
+    assert [(c / "result.json").stat().st_mtime_ns for c in cells] == stamps  # resumed: nothing rerun
+
+    out = tmp_path / "bench"
+    assert subprocess.run([*args, "--bench", str(out), "--tuned", str(tune_dir / "hparams.json")], cwd=ROOT,
+                          timeout=600).returncode == 0
+    result = json.loads((out / "cells" / f"lqr-ppo-seed{bench.HELD_OUT_SEED}-300" / "result.json").read_text())
+    assert result["hparams"] == chosen and result["seed"] == bench.HELD_OUT_SEED
+    assert json.loads((out / bench.BENCH_FILE).read_text())["hparams"] == {"lqr": {"ppo": chosen}}
+    bad = subprocess.run([*args, "--bench", str(out), "--tuned", str(tmp_path / "missing.json")], cwd=ROOT,
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "--tuned" in bad.stderr and "missing.json" in bad.stderr

@@ -3,6 +3,8 @@
     pip install -e ".[baselines]" --extra-index-url https://download.pytorch.org/whl/cpu
     python tools/sb3_baselines.py [--tasks crawler lqr] [--algos ppo sac] [--steps 20000] [--seeds 0 1 ...]
                                   [--hparams KEY=VALUE ...] [--torch-threads 1] [--json PATH] [--record PATH]
+    python tools/sb3_baselines.py --tune DIR [--runs 4] ...      # the learning-rate tuning
+    python tools/sb3_baselines.py --bench DIR [--runs 20] [--tuned DIR/hparams.json] ...
 
 Each (task, algorithm, seed) cell trains SB3's algorithm with its default hyper-parameters (``--hparams``
 overrides, e.g. ``learning_rate=1e-3``) for ``--steps`` agent steps on ``gym.make(npgpe/...)`` (episodes
@@ -20,6 +22,12 @@ episode is the whole budget (``max_episode_steps`` = ``--steps``: the robot is n
 method); *final* is the mean training reward over the last 10 % of the budget's agent steps and *greedy*
 the deterministic policy over ``npgpe.bench.GREEDY_STEPS`` steps from the initial state with trial k's
 evaluation stream; the learning curve is the training reward per window of steps / 100.
+
+``--tune DIR [--runs 4]`` tunes the learning rate with the budget every other method's tuning had
+(``npgpe bench --tune``: nine grid points x 4 runs x the budget, on ``npgpe.bench.TUNING_SEED``): nine
+rates a quarter decade apart around SB3's default 3e-4 (3e-5 ... 3e-3), the one with the best mean final
+average reward chosen, written to DIR/hparams.json; ``--bench DIR --tuned TUNE_DIR/hparams.json`` then
+runs the held-out cells with it. Both resume: a finished cell is read back, not rerun.
 
 ``--record PATH`` writes the training of each cell to a rerun recording (``npgpe.sb3.RecordingCallback``:
 the joint, reward and 3-D streams of an NPGPE run), ``npgpe replay PATH`` opens it: PATH itself for one
@@ -116,13 +124,14 @@ def _reward_logger(steps: int):
 
 
 def bench_run(task: str, algorithm: str, k: int, runs: int, steps: int, hparams: dict,
-              torch_threads: int = 1) -> dict:
-    """Run k of ``runs`` under the leaderboard's protocol (module docstring): final, greedy, window curve."""
+              torch_threads: int = 1, seed_root: int = bench.HELD_OUT_SEED) -> dict:
+    """Run k of ``runs`` under the leaderboard's protocol (module docstring): final, greedy, window curve.
+    ``seed_root`` is the bench cell's seed: the held-out seed, or the tuning seed for ``--tune``."""
     import stable_baselines3
     import torch
 
     torch.set_num_threads(torch_threads)
-    child = np.random.SeedSequence(bench.HELD_OUT_SEED).spawn(runs)[k]
+    child = np.random.SeedSequence(seed_root).spawn(runs)[k]
     seed = int(child.generate_state(1)[0] % 2 ** 31)
     cls = {"ppo": stable_baselines3.PPO, "sac": stable_baselines3.SAC}[algorithm]
     env = gym.make(envs.env_id(task), max_episode_steps=steps)
@@ -135,7 +144,7 @@ def bench_run(task: str, algorithm: str, k: int, runs: int, steps: int, hparams:
     if log.taken < steps:
         raise RuntimeError(f"{algorithm} took {log.taken} agent steps, fewer than the budget {steps}")
     greedy, _ = greedy_rollout(model, task, seed, bench.GREEDY_STEPS,
-                               rngs=trial_generators(bench.HELD_OUT_SEED, [k], runs)["eval"])
+                               rngs=trial_generators(seed_root, [k], runs)["eval"])
     window = max(1, steps // 100)  # the runner's default window
     starts = np.arange(0, steps, window)
     ends = np.minimum(starts + window, steps)
@@ -145,16 +154,24 @@ def bench_run(task: str, algorithm: str, k: int, runs: int, steps: int, hparams:
             "sb3_seed": seed, "agent_steps_taken": int(model.num_timesteps), "train_seconds": trained}
 
 
-def write_bench_cell(out: Path, task: str, algorithm: str, steps: int, runs: list[dict], hparams: dict) -> dict:
-    """``out``/cells/TASK-ALGO-seedS-bench/ (result.json, curves.npz) and its results.csv row."""
+def cell_name(task: str, algorithm: str, steps: int, seed_root: int = bench.HELD_OUT_SEED,
+              learning_rate: float | None = None) -> str:
+    """A bench cell's directory name; a tuning cell's names its learning rate too."""
+    rate = "" if learning_rate is None else f"-lr{learning_rate:.3g}"
+    return f"{task}-{algorithm}{rate}-seed{seed_root}-{steps}"
+
+
+def write_bench_cell(out: Path, task: str, algorithm: str, steps: int, runs: list[dict], hparams: dict,
+                     seed_root: int = bench.HELD_OUT_SEED, name: str | None = None) -> dict:
+    """``out``/cells/NAME/ (result.json, curves.npz) and its results.csv row."""
     import csv
 
-    name = f"{task}-{algorithm}-seed{bench.HELD_OUT_SEED}-{steps}"
+    name = name or cell_name(task, algorithm, steps, seed_root)
     cell = out / "cells" / name
     cell.mkdir(parents=True, exist_ok=True)
     final = [r["final"] for r in runs]
     greedy = [r["greedy"] for r in runs]
-    result = {"task": task, "agent": algorithm, "steps": steps, "trials": len(runs), "seed": bench.HELD_OUT_SEED,
+    result = {"task": task, "agent": algorithm, "steps": steps, "trials": len(runs), "seed": seed_root,
               "hparams": hparams, "final_average_reward": float(np.mean(final)),
               "final_average_reward_per_trial": final, "greedy_average_reward": float(np.mean(greedy)),
               "greedy_average_reward_per_trial": greedy, "greedy_steps": bench.GREEDY_STEPS, "diverged": False,
@@ -180,28 +197,83 @@ def write_bench_cell(out: Path, task: str, algorithm: str, steps: int, runs: lis
     return result
 
 
-def stored_cell(out: Path, task: str, algorithm: str, steps: int, runs: int, hparams: dict) -> dict | None:
-    """The result of that cell when ``out`` holds it finished with the same runs and hyper-parameters."""
+def stored_cell(out: Path, name: str, runs: int, hparams: dict) -> dict | None:
+    """The result of cell ``name`` when ``out`` holds it finished with the same runs and hyper-parameters."""
     try:
-        result = json.loads((out / "cells" / f"{task}-{algorithm}-seed{bench.HELD_OUT_SEED}-{steps}"
-                             / "result.json").read_text())
+        result = json.loads((out / "cells" / name / "result.json").read_text())
     except (OSError, ValueError):
         return None
     return result if result.get("trials") == runs and result.get("hparams") == hparams else None
 
 
-def write_bench_spec(out: Path, runs: int, hparams: dict, invocations: list) -> None:
+def run_cell(out: Path, task: str, algorithm: str, steps: int, runs: int, hparams: dict, torch_threads: int,
+             seed_root: int = bench.HELD_OUT_SEED, name: str | None = None) -> dict:
+    """The cell's result: read back when ``out`` holds it finished (resumable), else trained and written."""
+    name = name or cell_name(task, algorithm, steps, seed_root)
+    result = stored_cell(out, name, runs, hparams)
+    if result is None:
+        trained = [bench_run(task, algorithm, k, runs, steps, hparams, torch_threads, seed_root) for k in range(runs)]
+        result = write_bench_cell(out, task, algorithm, steps, trained, hparams, seed_root, name)
+    return result
+
+
+def write_bench_spec(out: Path, runs: int, hparams: dict[str, dict[str, dict]], invocations: list,
+                     seed_root: int = bench.HELD_OUT_SEED) -> None:
+    """``out``/bench.json, the spec ``npgpe bench --report`` reads; ``hparams[task][algorithm]`` as run."""
     import csv
 
     with open(out / "results.csv", newline="") as handle:
         rows = list(csv.DictReader(handle))
     spec = {"tasks": list(dict.fromkeys(r["task"] for r in rows)),
             "methods": list(dict.fromkeys(r["agent"] for r in rows)),
-            "budgets": sorted({int(r["steps"]) for r in rows}), "runs": runs, "seed": bench.HELD_OUT_SEED,
+            "budgets": sorted({int(r["steps"]) for r in rows}), "runs": runs, "seed": seed_root,
             "greedy_steps": bench.GREEDY_STEPS,
-            "hparams": {r["task"]: {r["agent"]: hparams} for r in rows} if hparams else {},
+            "hparams": {t: {a: h for a, h in algos.items() if h} for t, algos in hparams.items()
+                        if any(algos.values())},
             "invocations": invocations}
     (out / bench.BENCH_FILE).write_text(json.dumps(spec, indent=1) + "\n")
+
+
+#: The learning-rate grid of ``--tune``: nine points, a quarter decade apart, a decade either side of SB3's
+#: default (3e-4 for PPO and SAC). Nine points x the tuning runs x the budget: the budget every other
+#: method's tuning had (npgpe.bench.tuning_grid), spent on the one hyper-parameter.
+LEARNING_RATE_FACTORS = tuple(10 ** (k / 4) for k in range(-4, 5))
+SB3_LEARNING_RATE = 3e-4
+
+
+def learning_rates(base: float = SB3_LEARNING_RATE) -> list[float]:
+    return [float(f"{base * f:.3g}") for f in LEARNING_RATE_FACTORS]
+
+
+def tune(out: Path, task_names: list[str], algorithms: list[str], steps: int, runs: int, hparams: dict,
+         torch_threads: int) -> dict:
+    """The learning-rate tuning on the tuning seed (resumable, one cell per grid point), and its table:
+    for each task and algorithm the rate with the highest mean final average reward (the rule of
+    ``npgpe.bench.choose``), written to ``out``/hparams.json in ``npgpe bench --hparams``' format."""
+    table: dict[str, dict] = {}
+    for task in task_names:
+        for algorithm in algorithms:
+            grid = {}
+            for rate in learning_rates():
+                point = {**hparams, "learning_rate": rate}
+                name = cell_name(task, algorithm, steps, bench.TUNING_SEED, rate)
+                result = run_cell(out, task, algorithm, steps, runs, point, torch_threads, bench.TUNING_SEED, name)
+                grid[f"{rate:g}"] = result["final_average_reward"]
+                print(f"{task:>8} {algorithm} learning_rate {rate:<8g}: final {result['final_average_reward']:+.5f}, "
+                      f"greedy {result['greedy_average_reward']:+.5f} over {runs} runs", flush=True)
+            best = max(grid, key=grid.get)
+            table.setdefault(task, {})[algorithm] = {
+                "hparams": {**hparams, "learning_rate": float(best)}, "tuning_final_average_reward": grid[best],
+                "source": f"tools/sb3_baselines.py --tune: best final average reward of {len(grid)} learning rates x "
+                          f"{runs} runs x {steps} steps on seed {bench.TUNING_SEED}",
+                "grid": grid}
+    doc = {"description": "Learning rates of Stable-Baselines3's algorithms per task, chosen by "
+                          "tools/sb3_baselines.py --tune with the leaderboard's tuning budget (docs/LEADERBOARD.md)",
+           "tuning": {"seed": bench.TUNING_SEED, "budget": steps, "trials": runs,
+                      "learning_rates": learning_rates()},
+           "tasks": table}
+    (out / bench.TUNE_FILE).write_text(json.dumps(doc, indent=1) + "\n")
+    return doc
 
 
 def recording_path(record: Path, task: str, algorithm: str, seed: int, cells: int) -> Path:
@@ -232,7 +304,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", type=Path, default=Path("docs/results/sb3_baselines.json"))
     parser.add_argument("--record", type=Path, metavar="PATH", help="rerun recording(s) of the training (.rrd)")
     parser.add_argument("--bench", type=Path, metavar="DIR", help="the leaderboard's protocol, into this bench directory")
-    parser.add_argument("--runs", type=int, default=20, help="with --bench: runs per task and algorithm")
+    parser.add_argument("--runs", type=int, default=None,
+                        help="with --bench: runs per task and algorithm (20); with --tune: runs per grid point (4)")
+    parser.add_argument("--tune", type=Path, metavar="DIR",
+                        help="tune the learning rate on the leaderboard's tuning seed, into this directory")
+    parser.add_argument("--tuned", type=Path, metavar="FILE",
+                        help="with --bench: per-task hyper-parameters from a --tune's hparams.json")
     args = parser.parse_args(argv)
     for name in args.tasks:
         if name not in tasks.names():
@@ -256,23 +333,39 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: --record must name an .rrd file, got {args.record}", file=sys.stderr)
         return 2
     hparams = dict(args.hparams)
+    if args.bench is not None and args.tune is not None:
+        print("error: --bench and --tune go in separate runs (--bench DIR --tuned TUNE_DIR/hparams.json)",
+              file=sys.stderr)
+        return 2
+    if (args.bench is not None or args.tune is not None) and (args.record is not None or (args.runs or 1) < 1):
+        print("error: --bench and --tune take a positive --runs and no --record", file=sys.stderr)
+        return 2
+    if args.tuned is not None and args.bench is None:
+        print("error: --tuned goes with --bench", file=sys.stderr)
+        return 2
+    if args.tune is not None:
+        args.tune.mkdir(parents=True, exist_ok=True)
+        tune(args.tune, args.tasks, args.algos, args.steps, args.runs or 4, hparams, args.torch_threads)
+        return 0
     if args.bench is not None:
-        if args.record is not None or args.runs < 1:
-            print("error: --bench takes a positive --runs and no --record", file=sys.stderr)
+        runs = args.runs or 20
+        try:
+            tuned = {} if args.tuned is None else bench.load_hparams(args.tuned)
+        except ValueError as error:
+            print(f"error: {str(error).replace('--hparams', '--tuned', 1)}", file=sys.stderr)
             return 2
         started = time.perf_counter()
         spec_file = args.bench / bench.BENCH_FILE
         before = json.loads(spec_file.read_text()).get("invocations", []) if spec_file.exists() else []
+        used: dict[str, dict[str, dict]] = {}
         for task in args.tasks:
             for algorithm in args.algos:
-                result = stored_cell(args.bench, task, algorithm, args.steps, args.runs, hparams)
-                if result is None:  # a finished cell is not rerun
-                    runs = [bench_run(task, algorithm, k, args.runs, args.steps, hparams, args.torch_threads)
-                            for k in range(args.runs)]
-                    result = write_bench_cell(args.bench, task, algorithm, args.steps, runs, hparams)
+                point = {**tuned.get(task, {}).get(algorithm, {}), **hparams}
+                used.setdefault(task, {})[algorithm] = point
+                result = run_cell(args.bench, task, algorithm, args.steps, runs, point, args.torch_threads)
                 print(f"{task:>8} {algorithm}: final {result['final_average_reward']:+.5f}, greedy "
-                      f"{result['greedy_average_reward']:+.5f} per step over {args.runs} runs, {args.steps} steps")
-                write_bench_spec(args.bench, args.runs, hparams,
+                      f"{result['greedy_average_reward']:+.5f} per step over {runs} runs, {args.steps} steps")
+                write_bench_spec(args.bench, runs, used,
                                  [*before, {"wall_seconds": time.perf_counter() - started, "tool": "sb3_baselines.py"}])
         return 0
     n_cells = len(args.tasks) * len(args.algos) * len(args.seeds)
