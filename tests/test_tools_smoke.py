@@ -1,5 +1,5 @@
 """Smoke tests of tools/bench_natural_gradient.py, tools/fig2_lqr.py, tools/noise_reward_growth.py, tools/lqr_methods.py,
-tools/nes_crosscheck.py and tools/leaderboard_pilot.py at tiny sizes."""
+tools/nes_crosscheck.py, tools/leaderboard_pilot.py and tools/fig4_crawler.py at tiny sizes."""
 
 from __future__ import annotations
 
@@ -111,3 +111,22 @@ def test_leaderboard_pilot_tiny(tmp_path):
         best = max(points, key=lambda p: p["final_average_reward"])
         assert result["chosen"][method] == {"scale": best["scale"], "spread": best["spread"],
                                             "hparams": best["hparams"]}
+
+
+def test_fig4_crawler_tiny_reports_the_paired_gain_of_the_longer_run(tmp_path):
+    """The horizon rows of tools/fig4_crawler.py: each trial's whole-run final minus its first-H final, whose
+    mean must equal the difference of the two reported means (computed separately from the curves)."""
+    out_json, raw = tmp_path / "fig4.json", tmp_path / "raw.npz"
+    _run("fig4_crawler.py", "--trials", "3", "--steps", "400", "--workers", "1", "--horizons", "200",
+         "--out-json", str(out_json), "--out-dir", str(tmp_path), "--save-npz", str(raw))
+    result = json.loads(out_json.read_text())
+    with np.load(raw) as curves:
+        for agent, rows in result["horizons"].items():
+            row = rows["200"]
+            windows = curves[f"{agent}/window_reward"]  # 100 windows of 4 steps
+            full, short = windows[:, 90:].mean(axis=1), windows[:, 45:50].mean(axis=1)
+            assert row["final_average_reward"]["mean"] == pytest.approx(short.mean(), rel=1e-12)
+            assert row["gain_to_full_run"]["mean"] == pytest.approx(
+                result["methods"][agent]["final_average_reward"]["mean"] - row["final_average_reward"]["mean"],
+                rel=1e-9, abs=1e-15)
+            assert row["trials_losing_to_full_run"] == int((full < short).sum())

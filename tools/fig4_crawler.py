@@ -128,6 +128,17 @@ def summarize(results: dict, trials: int, steps: int, seed: int, workers: int) -
     return summary
 
 
+def paired_gain(window_reward: np.ndarray, window: int, h: int) -> dict:
+    """Per trial, the whole run's final average reward minus that of its first ``h`` steps (the last tenth
+    of each): mean ± s.e. over trials, and how many trials lose (issue: "final at 100 000 ≥ at 20 000")."""
+    steps = window_reward.shape[1] * window
+    full = window_reward[:, (steps - steps // 10) // window:].mean(axis=1)
+    short = window_reward[:, (h - h // 10) // window: h // window].mean(axis=1)
+    gain = full - short
+    return {"gain_to_full_run": mean_se(gain), "trials_losing_to_full_run": int((gain < 0).sum()),
+            "trials_falling_to_full_run": int(((short >= 0.02) & (full < 0.005)).sum())}
+
+
 def at_horizons(results: dict, horizons: list[int], seed: int) -> dict:
     """The numbers a run stopped at each horizon H would report, read from the longer run: nothing in a
     trial depends on the horizon, so its first H steps are those of an H-step run. Final average
@@ -144,7 +155,8 @@ def at_horizons(results: dict, horizons: list[int], seed: int) -> dict:
             greedy = npgpe.evaluate("crawler", r["param_path"][:, h // window - 1], 500, seed=seed)
             rows[str(h)] = {"final_average_reward": mean_se(tail),
                             "greedy_speed": mean_se(greedy / crawler.CONTROL_PERIOD),
-                            "trials_final_below_0.005": int((tail < 0.005).sum())}
+                            "trials_final_below_0.005": int((tail < 0.005).sum()),
+                            **paired_gain(r["window_reward"], window, h)}
         out[agent] = rows
     return out
 
@@ -240,7 +252,8 @@ def main(argv=None) -> dict:
     for agent, rows in summary.get("horizons", {}).items():
         for h, m in rows.items():
             print(f"{NAMES[agent]:7s} at {h:>6}: final {_fmt(m['final_average_reward'])} m/step  "
-                  f"greedy {_fmt(m['greedy_speed'])} m/s")
+                  f"greedy {_fmt(m['greedy_speed'])} m/s  full run − this: {_fmt(m['gain_to_full_run'])} "
+                  f"({m['trials_losing_to_full_run']} trials lose, {m['trials_falling_to_full_run']} fall)")
     print(f"total {summary['total_wall_seconds']:.0f} s; wrote {args.out_json}, {path}")
     return summary
 
