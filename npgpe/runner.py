@@ -707,7 +707,8 @@ def run(config: RunConfig, run_dir: Path | None = None, resume: bool = False,
     ``progress(trial_steps, mean_reward)`` is called now and then with the trial-steps done since
     the last call (mean_reward is NaN when the workers report it). A resumed run first loads every
     checkpoint here (CheckpointError before any step). SIGTERM or SIGINT during training (with a run
-    directory) checkpoints every chunk after its current step and raises :class:`Interrupted`.
+    directory) checkpoints every chunk after its current step and raises :class:`Interrupted`; a worker
+    process that dies (SIGKILL) stops the others the same way and raises :class:`WorkerDied`.
     """
     global _stop_signal
     _stop_signal = None
