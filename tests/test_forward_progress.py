@@ -9,6 +9,9 @@ Fast, the defaults: NPG(u) with the crawler defaults (the README's main job) lea
 5000 steps: its exploring policy's final average reward and its greedy controller's speed clear
 thresholds set at half the lowest measured over seeds 0-3.
 
+Fast, the long-horizon defaults of NAC(u) and NPG(w) on the crawler: each learns within 8000 steps
+(thresholds at half the lowest measured over seeds 0-3).
+
 Slow (``-m slow``): over 10 seeds NPG(u)'s mean final average reward on the crawler exceeds
 NPG(w)'s (same budget; the paper claims the opposite, which we do not reproduce), and on the LQR NPG(w) brings the trial-mean gain within 0.05 of the
 Riccati gain w* for good in fewer steps than VPG(u).
@@ -81,6 +84,35 @@ def test_npgu_with_the_crawler_defaults_learns_to_crawl():
     speed = result["greedy_average_reward"] / 0.2
     assert final.mean() > DEFAULTS_FINAL_THRESHOLD, f"final {final.mean():.4f} m/step, per trial {final.round(4)}"
     assert speed.mean() > DEFAULTS_GREEDY_THRESHOLD, f"greedy {speed.mean():.3f} m/s, per trial {speed.round(3)}"
+
+
+# ----------------------------------------------------------------------------- fast: crawler, NAC(u) and NPG(w) defaults
+# The defaults that hold at long horizons (docs/RESULTS.md, "Defaults that hold at long horizons"; Fig. 4
+# at 100 000 steps): NAC(u) α = 15.81, σ₀ = 0.1, critic ridge 0.1; NPG(w) α = 0.1, σ₀ = 1. Measured
+# with them, 8000 steps, seeds 0-3: NAC(u) (K = 8) trial-mean final 0.0296, 0.0294, 0.0296, 0.0284 m/step,
+# greedy 0.164, 0.141, 0.166, 0.163 m/s (300 steps); NPG(w) (K = 16) final 0.0047, 0.0038, 0.0046, 0.0047,
+# final − first window 0.0086, 0.0065, 0.0081, 0.0084 (its greedy controller does not move yet at this
+# budget: 20 000 steps give 0.002 m/s, 100 000 give 0.086). Thresholds: half the lowest.
+NACU_FINAL_THRESHOLD, NACU_GREEDY_THRESHOLD = 0.0142, 0.070
+NPGW_DEFAULTS_FINAL_THRESHOLD, NPGW_DEFAULTS_GAIN_THRESHOLD = 0.0019, 0.0032
+
+
+def test_nacu_with_the_crawler_defaults_learns_to_crawl():
+    result = run(RunConfig(task="crawler", agent="nac-u", steps=8000, trials=8, seed=0, workers=1, greedy_steps=300))
+    assert result["hparams"]["critic_ridge"] == 0.1  # the ridge that stops the actor's runaway in w
+    final = result["final_average_reward"]
+    speed = result["greedy_average_reward"] / 0.2
+    assert final.mean() > NACU_FINAL_THRESHOLD, f"final {final.mean():.4f} m/step, per trial {final.round(4)}"
+    assert speed.mean() > NACU_GREEDY_THRESHOLD, f"greedy {speed.mean():.3f} m/s, per trial {speed.round(3)}"
+
+
+def test_npgw_with_the_crawler_defaults_moves_forward():
+    result = run(RunConfig(task="crawler", agent="npg-w", steps=8000, trials=16, seed=0, workers=1, greedy_steps=0))
+    assert result["hparams"]["alpha"] == 0.1  # the α that keeps NPG(w) from decaying by 100 000 steps
+    final = result["final_average_reward"]
+    first = result["window_reward"][:, 0].mean()
+    assert final.mean() > NPGW_DEFAULTS_FINAL_THRESHOLD, f"final {final.mean():.4f} m/step, per trial {final.round(4)}"
+    assert final.mean() - first > NPGW_DEFAULTS_GAIN_THRESHOLD, f"final {final.mean():.5f} vs first window {first:.5f}"
 
 
 # ----------------------------------------------------------------------------- slow: crawler, NPG(w) vs NPG(u)
