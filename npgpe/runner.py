@@ -751,7 +751,8 @@ def _run_pool(config: RunConfig, n_chunks: int, run_dir, resume: bool, progress)
     Each worker sends its result, or its exception, through its own pipe; the parent waits on the
     pipes, so a worker that ends without sending (killed, e.g. by the out-of-memory killer) is seen
     at once: the other workers are asked to checkpoint and stop (SIGUSR1), and :class:`WorkerDied`
-    is raised. A worker's exception stops the others the same way, then is raised here.
+    is raised (without a run directory they are ended instead). A worker's exception stops the others
+    the same way, then is raised here.
     (A ``multiprocessing.Pool`` would wait for ever for a task whose worker was killed.) Fork, not
     spawn: learners and tasks registered at run time carry over. SIGUSR1 stays blocked while the
     workers start, so a forwarded stop waits for their handler."""
@@ -793,7 +794,7 @@ def _run_pool(config: RunConfig, n_chunks: int, run_dir, resume: bool, progress)
                     continue
                 if failure is None:
                     failure = value
-                    _stop_workers(p for p, receive in workers if receive in waiting)
+                    _stop_workers([p for p, receive in workers if receive in waiting], run_dir is not None)
             if progress is not None and counter.value > seen:
                 progress(counter.value - seen, float("nan"))
                 seen = counter.value
@@ -811,8 +812,12 @@ def _run_pool(config: RunConfig, n_chunks: int, run_dir, resume: bool, progress)
     return parts, _stop_signal
 
 
-def _stop_workers(processes) -> None:
-    """Ask workers to checkpoint after their current step and return (their SIGUSR1 handler)."""
+def _stop_workers(processes, checkpointing: bool) -> None:
+    """Ask workers to checkpoint after their current step and return (their SIGUSR1 handler); without a
+    run directory there is nothing to keep, and they are ended (SIGTERM)."""
     for process in processes:
         with contextlib.suppress(ProcessLookupError):
-            os.kill(process.pid, signal.SIGUSR1)
+            if checkpointing:
+                os.kill(process.pid, signal.SIGUSR1)
+            else:
+                process.terminate()

@@ -430,3 +430,28 @@ def test_a_killed_worker_ends_the_run_with_its_checkpoints_and_resume_loses_no_w
     assert not any(w.is_running() and w.status() != psutil.STATUS_ZOMBIE for w in workers)
     assert _train(out, *args, "--resume") == 0
     _assert_same_run(out, tmp_path / "uninterrupted")
+
+
+def test_a_killed_worker_of_a_run_without_a_directory_raises_at_once():
+    """Through the Python API, no run directory: nothing to checkpoint, so the other worker is ended and
+    WorkerDied names the lost trials (a long run: without the fix it would train to its end or hang)."""
+    import multiprocessing
+    import threading
+
+    config = runner.RunConfig(task="lqr", agent="npg-w", steps=5_000_000, trials=4, seed=1, workers=2)
+
+    def kill_one():
+        deadline = time.monotonic() + 30
+        while len(multiprocessing.active_children()) < 2 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.5)
+        os.kill(sorted(multiprocessing.active_children(), key=lambda p: p.name)[-1].pid, signal.SIGKILL)
+
+    killer = threading.Thread(target=kill_one)
+    started = time.monotonic()
+    killer.start()
+    with pytest.raises(runner.WorkerDied, match=r"trials 2–3 ended without its result \(killed by SIGKILL.*"
+                                                r"nothing was checkpointed"):
+        runner.run(config)
+    killer.join()
+    assert time.monotonic() - started < 60 and multiprocessing.active_children() == []
