@@ -420,7 +420,12 @@ def test_a_killed_worker_ends_the_run_with_its_checkpoints_and_resume_loses_no_w
     workers = psutil.Process(proc.pid).children()
     assert len(workers) == 2 and proc.poll() is None
     workers[0].send_signal(signal.SIGKILL)
-    _, err = proc.communicate(timeout=60)
+    try:
+        _, err = proc.communicate(timeout=60)
+    finally:  # a run that hangs (as under multiprocessing.Pool) is not left behind
+        for process in [proc, *workers]:
+            if process.poll() is None if process is proc else process.is_running():
+                process.kill()
     assert proc.returncode == 75, err
     line = _one_line(err)
     assert "ended without its result (killed by SIGKILL" in line and "--resume" in line
