@@ -636,6 +636,12 @@ def run(cells: Spec | list[RunConfig | dict[str, Any]], out: str | os.PathLike, 
                     if on_cell is not None:
                         on_cell(rows[cid])
             finally:  # an interrupt or an error here: the cells still running are stopped, their results dropped
+                with contextlib.suppress(Exception):
+                    # a force-cancel racing a task's completion aborts Ray 2.61's driver ("Tried to complete
+                    # task that was not pending", seen once in the SIGTERM test): leave the finished ones be
+                    finished, _ = ray.wait(list(pending), num_returns=len(pending), timeout=0)
+                    for ref in finished:
+                        del pending[ref]
                 for ref in pending:
                     with contextlib.suppress(Exception):
                         ray.cancel(ref, force=True)
