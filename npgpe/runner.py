@@ -25,8 +25,8 @@ import itertools
 import json
 import math
 import multiprocessing
-import os
 import multiprocessing.connection
+import os
 import signal
 import threading
 import time
@@ -289,7 +289,7 @@ def _atomic_savez(path: Path, arrays: dict[str, np.ndarray]) -> None:
 # ----------------------------------------------------------------------------- stopping on a signal
 #: The signals that make training checkpoint and stop: SIGINT and SIGTERM in the main process; in a
 #: pool worker SIGINT (Ctrl-C reaches the whole process group) and SIGUSR1 (the parent forwards its
-#: signal so), SIGTERM staying the pool's way to end a worker.
+#: signal so), SIGTERM staying the parent's way to end a worker.
 _STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 _stop_signal: int | None = None
 _in_worker = False  # a pool worker: its handlers are set (and a stop may have come) before run_chunk
@@ -684,9 +684,7 @@ def _worker_main(send, counter, args) -> None:
 def _forward_stop(signum, frame) -> None:
     """The parent's handler: stop, and have every worker checkpoint and stop."""
     _request_stop(signum, frame)
-    for child in multiprocessing.active_children():
-        with contextlib.suppress(ProcessLookupError):
-            os.kill(child.pid, signal.SIGUSR1)
+    _stop_workers(multiprocessing.active_children(), checkpointing=True)
 
 
 def _worker(args):

@@ -128,12 +128,9 @@ def summarize(results: dict, trials: int, steps: int, seed: int, workers: int) -
     return summary
 
 
-def paired_gain(window_reward: np.ndarray, window: int, h: int) -> dict:
-    """Per trial, the whole run's final average reward minus that of its first ``h`` steps (the last tenth
-    of each): mean ± s.e. over trials, and how many trials lose (issue: "final at 100 000 ≥ at 20 000")."""
-    steps = window_reward.shape[1] * window
-    full = window_reward[:, (steps - steps // 10) // window:].mean(axis=1)
-    short = window_reward[:, (h - h // 10) // window: h // window].mean(axis=1)
+def paired_gain(full: np.ndarray, short: np.ndarray) -> dict:
+    """Per trial, the whole run's final average reward ``full`` minus ``short``, that of its first H steps:
+    mean ± s.e. over trials, and how many trials lose (issue: "final at 100 000 ≥ at 20 000")."""
     gain = full - short
     return {"gain_to_full_run": mean_se(gain), "trials_losing_to_full_run": int((gain < 0).sum()),
             "trials_falling_to_full_run": int(((short >= 0.02) & (full < 0.005)).sum())}
@@ -156,7 +153,7 @@ def at_horizons(results: dict, horizons: list[int], seed: int) -> dict:
             rows[str(h)] = {"final_average_reward": mean_se(tail),
                             "greedy_speed": mean_se(greedy / crawler.CONTROL_PERIOD),
                             "trials_final_below_0.005": int((tail < 0.005).sum()),
-                            **paired_gain(r["window_reward"], window, h)}
+                            **paired_gain(r["final_average_reward"], tail)}
         out[agent] = rows
     return out
 

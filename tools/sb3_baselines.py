@@ -161,12 +161,11 @@ def cell_name(task: str, algorithm: str, steps: int, seed_root: int = bench.HELD
     return f"{task}-{algorithm}{rate}-seed{seed_root}-{steps}"
 
 
-def write_bench_cell(out: Path, task: str, algorithm: str, steps: int, runs: list[dict], hparams: dict,
-                     seed_root: int = bench.HELD_OUT_SEED, name: str | None = None) -> dict:
+def write_bench_cell(out: Path, name: str, task: str, algorithm: str, steps: int, runs: list[dict], hparams: dict,
+                     seed_root: int) -> dict:
     """``out``/cells/NAME/ (result.json, curves.npz) and its results.csv row."""
     import csv
 
-    name = name or cell_name(task, algorithm, steps, seed_root)
     cell = out / "cells" / name
     cell.mkdir(parents=True, exist_ok=True)
     final = [r["final"] for r in runs]
@@ -213,12 +212,11 @@ def run_cell(out: Path, task: str, algorithm: str, steps: int, runs: int, hparam
     result = stored_cell(out, name, runs, hparams)
     if result is None:
         trained = [bench_run(task, algorithm, k, runs, steps, hparams, torch_threads, seed_root) for k in range(runs)]
-        result = write_bench_cell(out, task, algorithm, steps, trained, hparams, seed_root, name)
+        result = write_bench_cell(out, name, task, algorithm, steps, trained, hparams, seed_root)
     return result
 
 
-def write_bench_spec(out: Path, runs: int, hparams: dict[str, dict[str, dict]], invocations: list,
-                     seed_root: int = bench.HELD_OUT_SEED) -> None:
+def write_bench_spec(out: Path, runs: int, hparams: dict[str, dict[str, dict]], invocations: list) -> None:
     """``out``/bench.json, the spec ``npgpe bench --report`` reads; ``hparams[task][algorithm]`` as run."""
     import csv
 
@@ -226,7 +224,7 @@ def write_bench_spec(out: Path, runs: int, hparams: dict[str, dict[str, dict]], 
         rows = list(csv.DictReader(handle))
     spec = {"tasks": list(dict.fromkeys(r["task"] for r in rows)),
             "methods": list(dict.fromkeys(r["agent"] for r in rows)),
-            "budgets": sorted({int(r["steps"]) for r in rows}), "runs": runs, "seed": seed_root,
+            "budgets": sorted({int(r["steps"]) for r in rows}), "runs": runs, "seed": bench.HELD_OUT_SEED,
             "greedy_steps": bench.GREEDY_STEPS,
             "hparams": {t: {a: h for a, h in algos.items() if h} for t, algos in hparams.items()
                         if any(algos.values())},
@@ -253,20 +251,20 @@ def tune(out: Path, task_names: list[str], algorithms: list[str], steps: int, ru
     table: dict[str, dict] = {}
     for task in task_names:
         for algorithm in algorithms:
-            grid = {}
+            finals = {}
             for rate in learning_rates():
                 point = {**hparams, "learning_rate": rate}
                 name = cell_name(task, algorithm, steps, bench.TUNING_SEED, rate)
                 result = run_cell(out, task, algorithm, steps, runs, point, torch_threads, bench.TUNING_SEED, name)
-                grid[f"{rate:g}"] = result["final_average_reward"]
+                finals[rate] = result["final_average_reward"]
                 print(f"{task:>8} {algorithm} learning_rate {rate:<8g}: final {result['final_average_reward']:+.5f}, "
                       f"greedy {result['greedy_average_reward']:+.5f} over {runs} runs", flush=True)
-            best = max(grid, key=grid.get)
+            best = max(finals, key=finals.get)
             table.setdefault(task, {})[algorithm] = {
-                "hparams": {**hparams, "learning_rate": float(best)}, "tuning_final_average_reward": grid[best],
-                "source": f"tools/sb3_baselines.py --tune: best final average reward of {len(grid)} learning rates x "
+                "hparams": {**hparams, "learning_rate": best}, "tuning_final_average_reward": finals[best],
+                "source": f"tools/sb3_baselines.py --tune: best final average reward of {len(finals)} learning rates x "
                           f"{runs} runs x {steps} steps on seed {bench.TUNING_SEED}",
-                "grid": grid}
+                "grid": {f"{rate:g}": final for rate, final in finals.items()}}
     doc = {"description": "Learning rates of Stable-Baselines3's algorithms per task, chosen by "
                           "tools/sb3_baselines.py --tune with the leaderboard's tuning budget (docs/LEADERBOARD.md)",
            "tuning": {"seed": bench.TUNING_SEED, "budget": steps, "trials": runs,
