@@ -1,5 +1,5 @@
 """Smoke tests of tools/bench_natural_gradient.py, tools/fig2_lqr.py, tools/noise_reward_growth.py, tools/lqr_methods.py,
-tools/nes_crosscheck.py, tools/leaderboard_pilot.py and tools/fig4_crawler.py at tiny sizes."""
+tools/nes_crosscheck.py, tools/leaderboard_pilot.py, tools/fig4_crawler.py and tools/crawler_optimum.py at tiny sizes."""
 
 from __future__ import annotations
 
@@ -130,3 +130,29 @@ def test_fig4_crawler_tiny_reports_the_paired_gain_of_the_longer_run(tmp_path):
                 result["methods"][agent]["final_average_reward"]["mean"] - row["final_average_reward"]["mean"],
                 rel=1e-9, abs=1e-15)
             assert row["trials_losing_to_full_run"] == int((full < short).sum())
+
+
+def test_crawler_optimum_tiny_on_crawler3_scores_its_controller_as_the_dm_control_env_does(tmp_path):
+    """The three-link task's optimum search: 12 weights, and the reported reward is the one the
+    dm_control environment gives that controller, stepped here by hand (u = σ(W [o, 1]))."""
+    out_json = tmp_path / "o3.json"
+    _run("crawler_optimum.py", "--task", "crawler3", "--max-evals", "24", "--evals-per-restart", "12", "--popsize",
+         "6", "--steps", "30", "--transient", "5", "--verify-steps", "40", "--out-json", str(out_json))
+    result = json.loads(out_json.read_text())
+    assert result["task"] == "crawler3" and len(result["best_params"]) == 12
+    assert result["best_params_layout"].count("w_3,") == 4 and result["evaluations_used"] >= 24
+    from tasks import crawler3
+
+    w = np.asarray(result["best_params"]).reshape(3, 4)
+    env = crawler3.forward()
+    obs = env.reset().observation["joints"]
+    rewards = []
+    for _ in range(5 + 40):
+        step = env.step(1.0 / (1.0 + np.exp(-(w @ np.append(obs, 1.0)))))
+        rewards.append(step.reward)
+        obs = step.observation["joints"]
+    assert result["best_average_reward"] == pytest.approx(np.mean(rewards[5:]), rel=1e-9, abs=1e-12)
+    assert result["verification"]["average_reward_from_step_0"] == pytest.approx(np.mean(rewards[:40]), rel=1e-9,
+                                                                                  abs=1e-12)
+    # the search's own objective: the same controller over steps [transient, transient + steps)
+    assert result["objective_average_reward"] == pytest.approx(np.mean(rewards[5:35]), rel=1e-9, abs=1e-12)

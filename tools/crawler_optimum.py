@@ -1,7 +1,8 @@
-"""Empirical optimum of the crawler for the paper's controller class, by CMA-ES.
+"""Empirical optimum of a crawler task for the paper's controller class, by CMA-ES.
 
 The controller is the deterministic sigmoid perceptron of section 4.3,
-u_i = σ(Σ_j s_j w_ij) with s = [o₁, o₂, 1] (6 weights), run from the task's
+u_i = σ(Σ_j s_j w_ij) with s = [o₁, …, o_n, 1]: n(n + 1) weights, 6 for the
+two-link ``crawler`` and 12 for the three-link ``crawler3``, run from the task's
 initial state without exploration. CMA-ES (pycma) minimises
 
     f(w) = −(mean reward per step over steps [transient, transient + T))
@@ -16,11 +17,14 @@ from the initial state, no transient), so the number is comparable with the
 ``greedy_average_reward`` of a training run.
 
     python tools/crawler_optimum.py                       # writes docs/results/crawler_optimum.json
+    python tools/crawler_optimum.py --task crawler3 --max-evals 12000 --evals-per-restart 3000
+                                                          # writes docs/results/crawler3_optimum.json
     python tools/crawler_optimum.py --max-evals 300 --out-json /tmp/o.json   # quick check
 
 Output JSON: best_average_reward (m per step, from the long verification
-rollout), best_speed_m_per_s (= that / CONTROL_PERIOD), best_params (6, row by
-row: w_1,· for the shoulder, then w_2,· for the elbow), the short-objective
+rollout; the task's ``empirical_optimum`` reference), best_speed_m_per_s (= that
+/ CONTROL_PERIOD), best_params (n(n + 1), row by row: w_1,· for the joint
+nearest the body, then w_2,·, …), the short-objective
 value, the greedy 500-step number, CMA-ES settings, evaluations used, seeds,
 per-restart results, wall time.
 """
@@ -37,29 +41,43 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_OUT = ROOT / "docs" / "results" / "crawler_optimum.json"
+TASKS = ("crawler", "crawler3")
 
 
-def rollout(weights: np.ndarray, steps: int, transient: int = 0) -> np.ndarray:
-    """Mean reward per step over steps [transient, transient + steps) for each row of ``weights`` (K, 6):
-    the runner's greedy rollout, one deterministic crawler trial per row from the task's initial state."""
+def default_out(task: str) -> Path:
+    return ROOT / "docs" / "results" / f"{task}_optimum.json"
+
+
+def rollout(task: str, weights: np.ndarray, steps: int, transient: int = 0) -> np.ndarray:
+    """Mean reward per step over steps [transient, transient + steps) for each row of ``weights`` (K, n):
+    the runner's greedy rollout, one deterministic trial of ``task`` per row from its initial state."""
     from npgpe.runner import greedy_rollout
 
     weights = np.atleast_2d(np.asarray(weights, dtype=float))
     # the crawler is deterministic: the generators only set the number of trials
-    return greedy_rollout("crawler", weights, steps, [np.random.default_rng(0) for _ in weights], transient=transient)
+    return greedy_rollout(task, weights, steps, [np.random.default_rng(0) for _ in weights], transient=transient)
 
 
-def runner_greedy(weights: np.ndarray, greedy_steps: int = 500) -> np.ndarray:
+def runner_greedy(task: str, weights: np.ndarray, greedy_steps: int = 500) -> np.ndarray:
     """The greedy evaluation every run is scored with (``npgpe.evaluate``) of each row of ``weights``."""
     from npgpe import evaluate
 
-    return evaluate("crawler", np.atleast_2d(np.asarray(weights, dtype=float)), greedy_steps)
+    return evaluate(task, np.atleast_2d(np.asarray(weights, dtype=float)), greedy_steps)
+
+
+def n_joints(n_params: int) -> int:
+    """n of the perceptron with n(n + 1) weights (n observations and a bias per each of n servos)."""
+    joints = int(round((math.sqrt(1 + 4 * n_params) - 1) / 2))
+    assert joints * (joints + 1) == n_params, n_params
+    return joints
 
 
 def optimise(args) -> dict:
     import cma
 
+    from npgpe import controllers
+
+    n = controllers.for_task(args.task).n_params
     started = time.perf_counter()
     seeds = np.random.SeedSequence(args.seed).generate_state(args.restarts).tolist()
     restarts = []
@@ -70,7 +88,7 @@ def optimise(args) -> dict:
             break
         popsize = args.popsize * 2 ** i if args.ipop else args.popsize
         rng = np.random.default_rng(seeds[i])
-        x0 = rng.uniform(-args.x0_range, args.x0_range, 6)
+        x0 = rng.uniform(-args.x0_range, args.x0_range, n)
         budget = min(args.max_evals - evals, args.evals_per_restart)
         opts = cma.CMAOptions()
         opts.set({"popsize": popsize, "bounds": [-args.bound, args.bound], "seed": int(seeds[i]) % (2 ** 31 - 1) + 1,
@@ -81,7 +99,7 @@ def optimise(args) -> dict:
         t0 = time.perf_counter()
         while not es.stop():
             xs = es.ask()
-            f = -rollout(np.array(xs), args.steps, args.transient)
+            f = -rollout(args.task, np.array(xs), args.steps, args.transient)
             es.tell(xs, f.tolist())
             used += len(xs)
             j = int(np.argmin(f))
@@ -100,22 +118,26 @@ def optimise(args) -> dict:
               f"({time.perf_counter() - t0:.0f} s)", flush=True)
 
     w = best[1]
-    verify = float(rollout(w[None], args.verify_steps, args.transient)[0])
-    verify_from_0 = float(rollout(w[None], args.verify_steps, 0)[0])
-    greedy = float(runner_greedy(w[None])[0])
-    zero = float(rollout(np.zeros((1, 6)), args.steps, args.transient)[0])
+    verify = float(rollout(args.task, w[None], args.verify_steps, args.transient)[0])
+    verify_from_0 = float(rollout(args.task, w[None], args.verify_steps, 0)[0])
+    greedy = float(runner_greedy(args.task, w[None])[0])
+    zero = float(rollout(args.task, np.zeros((1, n)), args.steps, args.transient)[0])
     from tasks.crawler import CONTROL_PERIOD
 
+    joints = n_joints(n)
+    observations = ", ".join(f"o{j + 1}" for j in range(joints))
     return {
-        "description": "Empirical optimum of the crawler for the sigmoid-perceptron controller "
-                       "u_i = sigmoid(sum_j s_j w_ij), s = [o1, o2, 1], deterministic (mean controller, "
+        "task": args.task,
+        "description": f"Empirical optimum of the {args.task} task for the sigmoid-perceptron controller "
+                       f"u_i = sigmoid(sum_j s_j w_ij), s = [{observations}, 1], deterministic (mean controller, "
                        "no exploration) from the task's initial state, found by CMA-ES (pycma).",
         "best_average_reward": verify,
         "best_average_reward_units": "m per agent step (0.2 s)",
         "best_speed_m_per_s": verify / CONTROL_PERIOD,
         "best_params": w.tolist(),
-        "best_params_layout": "row by row: [w_1,o1, w_1,o2, w_1,bias, w_2,o1, w_2,o2, w_2,bias]; "
-                              "joint 1 = shoulder, joint 2 = elbow",
+        "best_params_layout": "row by row: [" + ", ".join(f"w_{i + 1},{s}" for i in range(joints)
+                                                        for s in [*observations.split(", "), "bias"])
+                              + "]; joint 1 nearest the body",
         "objective_average_reward": -best[0],
         "verification": {
             "steps": args.verify_steps, "transient": args.transient, "average_reward": verify,
@@ -141,12 +163,13 @@ def optimise(args) -> dict:
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--task", choices=TASKS, default="crawler")
     p.add_argument("--steps", type=int, default=300, help="agent steps averaged per evaluation (default 300)")
     p.add_argument("--transient", type=int, default=20, help="agent steps skipped before averaging (default 20)")
     p.add_argument("--verify-steps", type=int, default=2000, help="steps of the verification rollout")
     p.add_argument("--sigma0", type=float, default=4.0)
     p.add_argument("--bound", type=float, default=20.0, help="box bound |w_ij| <= bound")
-    p.add_argument("--x0-range", type=float, default=5.0, help="restart means uniform in [-x0_range, x0_range]^6")
+    p.add_argument("--x0-range", type=float, default=5.0, help="restart means uniform in [-x0_range, x0_range]^n")
     p.add_argument("--popsize", type=int, default=12, help="popsize of the first restart")
     p.add_argument("--no-ipop", dest="ipop", action="store_false", help="keep popsize fixed over restarts")
     p.add_argument("--restarts", type=int, default=6)
@@ -155,8 +178,9 @@ def main(argv=None) -> None:
     p.add_argument("--tolfun", type=float, default=1e-7)
     p.add_argument("--tolflat", type=int, default=10, help="pycma tolflatfitness (iterations)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out-json", type=Path, default=DEFAULT_OUT)
+    p.add_argument("--out-json", type=Path, default=None, help="default docs/results/TASK_optimum.json")
     args = p.parse_args(argv)
+    args.out_json = args.out_json or default_out(args.task)
     result = optimise(args)
     args.out_json.parent.mkdir(parents=True, exist_ok=True)
     args.out_json.write_text(json.dumps(result, indent=2) + "\n")
