@@ -50,7 +50,13 @@ def trials(rngs, model=None, sensor_noise: float = 0.0, time_limit: float = math
                                  time_limit=time_limit, control_period=control_period, observation=observation)
 
 
+#: Reward per step of the best sigmoid-perceptron controller found by CMA-ES (tools/crawler_optimum.py
+#: --task crawler3, docs/results/crawler3_optimum.json): 0.0745 m/step = 0.37 m/s over 2000 steps. Two
+#: searches of 12 000 evaluations (seeds 0 and 1) found different weights within 0.4 % of each other
+#: (0.0742 and 0.0745); the better is the reference, a lower bound on the controller class's optimum.
+EMPIRICAL_OPTIMUM = 0.07449691987852655
+
 SPEC = tasks.register("crawler3", crawler._spec(
-    forward, trials, N_LINKS, crawler.LEARNER_DEFAULTS, {},
+    forward, trials, N_LINKS, crawler.LEARNER_DEFAULTS, {"empirical_optimum": EMPIRICAL_OPTIMUM},
     "the crawler with a three-link arm (12 controller parameters); hyper-parameters not re-tuned",
     "Crawler3-v0"))

@@ -305,3 +305,27 @@ def test_model_that_is_not_a_crawler_raises(tmp_path):
 def test_model_argument_of_wrong_type_raises():
     with pytest.raises(ValueError, match="path to an MJCF file"):
         crawler.forward(model=42)
+
+
+@pytest.mark.parametrize("name", ["crawler", "crawler3"])
+def test_the_empirical_optimum_is_the_reward_of_the_optimums_controller_in_the_dm_control_env(name):
+    """The task's normaliser (reference["empirical_optimum"]) is what the controller that
+    tools/crawler_optimum.py found makes: its verification rollout (2000 steps after a 20-step
+    transient), stepped here through the task's dm_control environment with u = σ(W [o, 1])."""
+    import json
+    from pathlib import Path
+
+    found = json.loads((Path(__file__).resolve().parents[1] / "docs" / "results" / f"{name}_optimum.json").read_text())
+    spec = tasks.get(name)
+    assert spec.reference["empirical_optimum"] == found["best_average_reward"]
+    n = spec.controller[1]["n_controls"]
+    w = np.asarray(found["best_params"]).reshape(n, n + 1)
+    env = tasks.load(name)
+    obs = env.reset().observation["joints"]
+    rewards = []
+    for _ in range(found["verification"]["transient"] + found["verification"]["steps"]):
+        step = env.step(1.0 / (1.0 + np.exp(-(w @ np.append(obs, 1.0)))))
+        rewards.append(step.reward)
+        obs = step.observation["joints"]
+    assert np.mean(rewards[found["verification"]["transient"]:]) == pytest.approx(found["best_average_reward"],
+                                                                                  rel=1e-9)

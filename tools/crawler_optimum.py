@@ -17,8 +17,8 @@ from the initial state, no transient), so the number is comparable with the
 ``greedy_average_reward`` of a training run.
 
     python tools/crawler_optimum.py                       # writes docs/results/crawler_optimum.json
-    python tools/crawler_optimum.py --task crawler3 --max-evals 12000 --evals-per-restart 3000
-                                                          # writes docs/results/crawler3_optimum.json
+    python tools/crawler_optimum.py --task crawler3 --max-evals 12000 --evals-per-restart 3000 --seed 1
+                            # writes docs/results/crawler3_optimum.json (seed 0: crawler3_optimum_seed0.json)
     python tools/crawler_optimum.py --max-evals 300 --out-json /tmp/o.json   # quick check
 
 Output JSON: best_average_reward (m per step, from the long verification
