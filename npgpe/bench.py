@@ -1,9 +1,9 @@
 """The leaderboard's bench: every method on every task at equal budgets of agent steps, its runs on
 held-out seeds, then its statistics with rliable (Agarwal et al., NeurIPS 2021).
 
-    npgpe bench --tasks crawler,lqr --methods all --budget 20000 --seeds 20 --out DIR
+    npgpe bench --tasks crawler,crawler3,lqr --methods all --budget 20000 --seeds 20 --out DIR
     npgpe bench --report DIR                       # docs/LEADERBOARD.md's results and its figures
-    npgpe bench --tune --tasks crawler,lqr --methods all --budget 20000 --seeds 4 --out DIR
+    npgpe bench --tune --tasks crawler,crawler3,lqr --methods all --budget 20000 --seeds 4 --out DIR
                                                    # the equal-budget tuning: DIR/hparams.json
 
 A cell is one ``npgpe.train`` run of one method on one task at one budget holding the N runs as its
