@@ -103,9 +103,11 @@ def analyse(out: str | os.PathLike, reps: int = 2000) -> dict[str, Any]:
     analysis: dict[str, Any] = {"levels": levels, "methods": methods, "tasks": task_names, "budgets": budgets,
                                 "failed": data["failed"], "spec": data["spec"], "results": {}, "curves": {}}
     for budget in budgets:
+        # the tasks run at this budget: one with no cell here neither gets a table nor blocks the aggregate
+        budget_tasks = [t for t in task_names if any((t, budget, m) in found for m in methods)]
         for score in bench.SCORES:
             per_task, matrices = {}, {}
-            for task in task_names:
+            for task in budget_tasks:
                 low, optimum = levels[task]
                 scores = {m: bench.normalised(found[(task, budget, m)][score], low, optimum)[:, None]
                           for m in methods if (task, budget, m) in found}
@@ -116,16 +118,18 @@ def analyse(out: str | os.PathLike, reps: int = 2000) -> dict[str, Any]:
                                   "runs": {m: len(scores[m]) for m in scores}}
                 for m, column in scores.items():
                     matrices.setdefault(m, []).append(column)
-            complete = {m: np.hstack(c) for m, c in matrices.items() if len(c) == len(task_names)}
+            complete = {m: np.hstack(c) for m, c in matrices.items() if len(c) == len(budget_tasks)}
             overall = None
-            if len(task_names) > 1 and complete:
+            if len(budget_tasks) > 1 and complete:
                 overall = {"interval": _interval(complete, reps, BOOTSTRAP_SEED),
                            "improvement": _improvement(complete, reps, BOOTSTRAP_SEED),
                            "runs": {m: f"{c.shape[0]} × {c.shape[1]} tasks" for m, c in complete.items()},
                            "diverged": {m: sum(b["diverged"][m] for b in per_task.values()) for m in complete}}
             analysis["results"][(budget, score)] = {"per_task": per_task, "overall": overall,
-                                                    "all_runs": complete if complete else None}
-        for task in task_names:
+                                                    "all_runs": complete if complete else None,
+                                                    "tasks": budget_tasks,
+                                                    "partial": [m for m in matrices if m not in complete]}
+        for task in budget_tasks:
             low, optimum = levels[task]
             runs = {m: found[(task, budget, m)] for m in methods if (task, budget, m) in found}
             if not runs:
@@ -181,7 +185,7 @@ def _figures(analysis: dict[str, Any], figures: Path, reps: int) -> dict[str, Pa
                                              ax=ax, xlabel=r"normalised score $\tau$",
                                              ylabel=r"fraction of runs with score $> \tau$")
         ax.axvline(1.0, color="grey", lw=0.8, ls=":")
-        ax.set_title(f"{score} score, budget {budget}, tasks {', '.join(analysis['tasks'])}")
+        ax.set_title(f"{score} score, budget {budget}, tasks {', '.join(result['tasks'])}")
         ax.legend([Line2D([], [], color=colours[m], lw=2) for m in profiles], list(profiles), fontsize="small",
                   ncol=2)
         path = figures / f"profile_{score}_{budget}.png"
@@ -190,7 +194,7 @@ def _figures(analysis: dict[str, Any], figures: Path, reps: int) -> dict[str, Pa
         plt.close(fig)
         written[f"profile {score} {budget}"] = path
         improvement = (result["overall"] or {}).get("improvement") or \
-            result["per_task"][analysis["tasks"][0]]["improvement"]
+            result["per_task"][result["tasks"][0]]["improvement"]
         if improvement:
             reference = bench.REFERENCE_METHOD
             estimates = {f"{reference},{m}": np.array([v["p"]]) for m, v in improvement.items()}
@@ -254,9 +258,12 @@ def markdown(analysis: dict[str, Any], written: dict[str, Path], doc_dir: Path, 
     for (budget, score), result in analysis["results"].items():
         lines += [f"### Budget {budget}, {score} score", "", f"The {names[score]}, normalised.", ""]
         if result["overall"]:
-            lines += [f"All tasks together ({', '.join(analysis['tasks'])}; stratified bootstrap over runs "
+            lines += [f"All tasks together ({', '.join(result['tasks'])}; stratified bootstrap over runs "
                       f"within each task):", ""]
             lines += _table(result["overall"], analysis["methods"]) + [""]
+            if result["partial"]:
+                lines += [f"Not in the aggregate or the performance profile (not run on every task at this "
+                          f"budget): {', '.join(result['partial'])}.", ""]
         for task, block in result["per_task"].items():
             lines += [f"{task}:", ""] + _table(block, analysis["methods"], analysis["levels"][task]) + [""]
         for key in (f"profile {score} {budget}", f"improvement {score} {budget}"):

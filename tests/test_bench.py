@@ -251,3 +251,27 @@ def test_several_bench_directories_report_as_one(bench_dir, tmp_path, capsys):
     (other / bench.BENCH_FILE).write_text(json.dumps({**spec, "greedy_steps": 7}))
     assert main(["bench", "--report", str(bench_dir), str(other), "--doc", str(doc)]) == 2
     assert "greedy_steps 7" in capsys.readouterr().err
+
+
+def test_the_aggregate_covers_the_tasks_run_at_its_budget_and_names_the_methods_left_out(bench_dir, tmp_path):
+    """A bench where a task is run at one budget only and a method on one task only (crawler3 at 100 000
+    steps and PPO on the crawlers, in the leaderboard): the aggregate of a budget holds the tasks run at
+    it, and the methods run on all of them; the others are named."""
+    crawlers, short = tmp_path / "crawlers", tmp_path / "short"
+    assert main([*ARGV[:2], "crawler,crawler3", "--methods", "npg-w", *ARGV[5:], "--out", str(crawlers)]) == 0
+    assert main([*ARGV[:2], "lqr,crawler", "--methods", "npg-w", "--budget", "300", *ARGV[7:], "--out",
+                 str(short)]) == 0
+    analysis = leaderboard.analyse([bench_dir, crawlers, short], reps=50)
+    at_500, at_300 = analysis["results"][(500, "final")], analysis["results"][(300, "final")]
+    assert at_500["tasks"] == ["lqr", "crawler", "crawler3"] and at_500["partial"] == ["npg-u"]
+    assert at_300["tasks"] == ["lqr", "crawler"] and at_300["partial"] == [] and list(at_300["per_task"]) == \
+        ["lqr", "crawler"]
+    runs = bench.read_bench([bench_dir, crawlers, short])["cells"]
+    for budget, result in ((500, at_500), (300, at_300)):
+        assert set(result["overall"]["interval"]) == {"npg-w"}
+        pooled = np.concatenate([bench.normalised(runs[(task, budget, "npg-w")]["final"],
+                                                  *bench.reference_levels(task)) for task in result["tasks"]])
+        assert result["overall"]["interval"]["npg-w"]["iqm"] == pytest.approx(stats.trim_mean(pooled, 0.25))
+    text = leaderboard.markdown(analysis, {}, tmp_path)
+    assert "not run on every task at this budget): npg-u." in text
+    assert "All tasks together (lqr, crawler;" in text and "All tasks together (lqr, crawler, crawler3;" in text
