@@ -308,7 +308,8 @@ def test_model_argument_of_wrong_type_raises():
 
 
 @pytest.mark.parametrize("name", ["crawler", "crawler3"])
-def test_the_empirical_optimum_is_the_reward_of_the_optimums_controller_in_the_dm_control_env(name):
+def test_the_empirical_optimum_is_the_reward_of_the_optimums_controller_in_the_dm_control_env(name,
+                                                                                           perceptron_rewards):
     """The task's normaliser (reference["empirical_optimum"]) is what the controller that
     tools/crawler_optimum.py found makes: its verification rollout (2000 steps after a 20-step
     transient), stepped here through the task's dm_control environment with u = σ(W [o, 1])."""
@@ -320,12 +321,6 @@ def test_the_empirical_optimum_is_the_reward_of_the_optimums_controller_in_the_d
     assert spec.reference["empirical_optimum"] == found["best_average_reward"]
     n = spec.controller[1]["n_controls"]
     w = np.asarray(found["best_params"]).reshape(n, n + 1)
-    env = tasks.load(name)
-    obs = env.reset().observation["joints"]
-    rewards = []
-    for _ in range(found["verification"]["transient"] + found["verification"]["steps"]):
-        step = env.step(1.0 / (1.0 + np.exp(-(w @ np.append(obs, 1.0)))))
-        rewards.append(step.reward)
-        obs = step.observation["joints"]
-    assert np.mean(rewards[found["verification"]["transient"]:]) == pytest.approx(found["best_average_reward"],
-                                                                                  rel=1e-9)
+    verification = found["verification"]
+    rewards = perceptron_rewards(tasks.load(name), w, verification["transient"] + verification["steps"])
+    assert np.mean(rewards[verification["transient"]:]) == pytest.approx(found["best_average_reward"], rel=1e-9)

@@ -132,7 +132,8 @@ def test_fig4_crawler_tiny_reports_the_paired_gain_of_the_longer_run(tmp_path):
             assert row["trials_losing_to_full_run"] == int((full < short).sum())
 
 
-def test_crawler_optimum_tiny_on_crawler3_scores_its_controller_as_the_dm_control_env_does(tmp_path):
+def test_crawler_optimum_tiny_on_crawler3_scores_its_controller_as_the_dm_control_env_does(tmp_path,
+                                                                                           perceptron_rewards):
     """The three-link task's optimum search: 12 weights, and the reported reward is the one the
     dm_control environment gives that controller, stepped here by hand (u = σ(W [o, 1]))."""
     out_json = tmp_path / "o3.json"
@@ -143,14 +144,7 @@ def test_crawler_optimum_tiny_on_crawler3_scores_its_controller_as_the_dm_contro
     assert result["best_params_layout"].count("w_3,") == 4 and result["evaluations_used"] >= 24
     from tasks import crawler3
 
-    w = np.asarray(result["best_params"]).reshape(3, 4)
-    env = crawler3.forward()
-    obs = env.reset().observation["joints"]
-    rewards = []
-    for _ in range(5 + 40):
-        step = env.step(1.0 / (1.0 + np.exp(-(w @ np.append(obs, 1.0)))))
-        rewards.append(step.reward)
-        obs = step.observation["joints"]
+    rewards = perceptron_rewards(crawler3.forward(), np.asarray(result["best_params"]).reshape(3, 4), 5 + 40)
     assert result["best_average_reward"] == pytest.approx(np.mean(rewards[5:]), rel=1e-9, abs=1e-12)
     assert result["verification"]["average_reward_from_step_0"] == pytest.approx(np.mean(rewards[:40]), rel=1e-9,
                                                                                   abs=1e-12)

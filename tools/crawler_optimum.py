@@ -65,19 +65,13 @@ def runner_greedy(task: str, weights: np.ndarray, greedy_steps: int = 500) -> np
     return evaluate(task, np.atleast_2d(np.asarray(weights, dtype=float)), greedy_steps)
 
 
-def n_joints(n_params: int) -> int:
-    """n of the perceptron with n(n + 1) weights (n observations and a bias per each of n servos)."""
-    joints = int(round((math.sqrt(1 + 4 * n_params) - 1) / 2))
-    assert joints * (joints + 1) == n_params, n_params
-    return joints
-
-
 def optimise(args) -> dict:
     import cma
 
     from npgpe import controllers
 
-    n = controllers.for_task(args.task).n_params
+    controller = controllers.for_task(args.task)
+    n = controller.n_params
     started = time.perf_counter()
     seeds = np.random.SeedSequence(args.seed).generate_state(args.restarts).tolist()
     restarts = []
@@ -124,8 +118,8 @@ def optimise(args) -> dict:
     zero = float(rollout(args.task, np.zeros((1, n)), args.steps, args.transient)[0])
     from tasks.crawler import CONTROL_PERIOD
 
-    joints = n_joints(n)
-    observations = ", ".join(f"o{j + 1}" for j in range(joints))
+    joints = controller.n_controls
+    observations = ", ".join(f"o{j + 1}" for j in range(controller.n_state - 1))
     return {
         "task": args.task,
         "description": f"Empirical optimum of the {args.task} task for the sigmoid-perceptron controller "
