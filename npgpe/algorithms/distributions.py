@@ -225,6 +225,22 @@ def vanilla_cholesky_gradient(xi: np.ndarray, packed: np.ndarray) -> tuple[np.nd
 
 # ----------------------------------------------------------------------------- distributions
 
+def gaussian_kl(mean0, chol0, mean1, chol1) -> np.ndarray:
+    """KL(N(m₀, C₀ᵀC₀) ‖ N(m₁, C₁ᵀC₁)) for upper-triangular C, over leading batch axes:
+
+        ½ [‖C₀C₁⁻¹‖²_F + ‖C₁⁻ᵀ(m₁ − m₀)‖² − n] + Σ_i (log|c₁,ii| − log|c₀,ii|)
+
+    (tr Σ₁⁻¹Σ₀ = ‖C₀C₁⁻¹‖²_F, log det Σ = 2 Σ_i log|c_ii|). The size of a policy update: μ(w̃|θ) before
+    and after for NPG(w), π_U(u|s, θ) at one state for the control-based learners.
+    """
+    mean0, chol0, mean1, chol1 = (np.asarray(a, dtype=float) for a in (mean0, chol0, mean1, chol1))
+    n = mean0.shape[-1]
+    ratio = _solve_lower_transposed(chol1[..., None, :, :], chol0)  # rows of C₀C₁⁻¹: C₁ᵀ x_i = (row i of C₀)
+    whitened = _solve_lower_transposed(chol1, mean1 - mean0)
+    log_det = np.log(np.abs(_diagonal(chol1))) - np.log(np.abs(_diagonal(chol0)))
+    return 0.5 * ((ratio * ratio).sum(axis=(-2, -1)) + (whitened * whitened).sum(axis=-1) - n) + log_det.sum(axis=-1)
+
+
 class CholeskyGaussian:
     """μ(w̃|θ) = N(w, CᵀC) with C upper triangular and a non-zero diagonal."""
 

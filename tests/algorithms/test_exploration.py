@@ -263,3 +263,25 @@ def test_rank_one_eq5_equals_the_matrix_form_and_std_the_covariance(n):
     np.testing.assert_allclose(grad_chol, expected, rtol=1e-12, atol=1e-12)
     assert np.all(np.tril(grad_chol, -1) == 0.0)
     np.testing.assert_allclose(mu.std, np.sqrt(np.diag(chol.T @ chol)), rtol=1e-13)
+
+
+@pytest.mark.parametrize("n", [1, 2, 5])
+def test_gaussian_kl_against_the_dense_formula_and_monte_carlo(n):
+    from npgpe.algorithms.distributions import gaussian_kl
+    rng = np.random.default_rng(n)
+    mean0, mean1 = rng.normal(size=(2, 3, n))
+    chol0, chol1 = (np.triu(rng.normal(size=(3, n, n)), 1) + np.eye(n) * rng.uniform(0.5, 2.0, size=(3, 1, n))
+                    for _ in range(2))
+    cov0, cov1 = chol0.transpose(0, 2, 1) @ chol0, chol1.transpose(0, 2, 1) @ chol1
+    d = mean1 - mean0
+    dense = 0.5 * (np.trace(np.linalg.solve(cov1, cov0), axis1=1, axis2=2) + np.einsum("ki,kij,kj->k", d, np.linalg.inv(cov1), d)
+                   - n + np.linalg.slogdet(cov1)[1] - np.linalg.slogdet(cov0)[1])
+    kl = gaussian_kl(mean0, chol0, mean1, chol1)
+    assert np.allclose(kl, dense, rtol=1e-10, atol=1e-12)
+    assert np.all(kl > 0) and np.allclose(gaussian_kl(mean0, chol0, mean0, chol0), 0.0, atol=1e-12)
+    # E_0[log p0 − log p1] by sampling from the first Gaussian
+    p0, p1 = CholeskyGaussian(mean0, chol0), CholeskyGaussian(mean1, chol1)
+    draws = np.stack([p0.sample(rng)[0] for _ in range(20000)])
+    estimate = np.mean(p0.log_prob(draws) - p1.log_prob(draws), axis=0)
+    spread = np.std(p0.log_prob(draws) - p1.log_prob(draws), axis=0) / np.sqrt(len(draws))
+    assert np.all(np.abs(estimate - kl) < 5 * spread)
