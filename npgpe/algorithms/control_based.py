@@ -19,9 +19,11 @@ from npgpe.algorithms.registry import register_learner
 
 @dataclass
 class NPGUHparams(GPOMDPHparams):
-    """NPG(u): the GPOMDP hyper-parameters and the ridge λ of eq. (3)."""
+    """NPG(u): the GPOMDP hyper-parameters, the ridge λ of eq. (3) and the Fisher's forgetting rate κ."""
 
     fisher_ridge: float = number(1e-3, 0.0, low_open=True, doc="λ of eq. (3)")
+    fisher_rate: float = number(0.0, 0.0, 1.0, doc="κ: eq. (3) averages with weight max(1/t, κ) (0: the paper's "
+                                                   "1/t; κ > 0 is beyond the paper, docs/FALLS.md)")
 
 
 class ControlExploration:
@@ -73,7 +75,12 @@ class VPGU(ControlExploration, GPOMDP):
 
 
 class NPGU(ControlExploration, GPOMDP):
-    """NPG(u): g_t = F_t⁻¹∇log π with F_t the online FIM estimate of eq. (3), solved each step."""
+    """NPG(u): g_t = F_t⁻¹∇log π with F_t the online FIM estimate of eq. (3), solved each step.
+
+    Eq. (3) weighs step t by 1/t, an average over every policy so far; with κ > 0 the weight is
+    max(1/t, κ), so F_t forgets policies older than about 1/κ steps and follows the current one
+    (beyond the paper: with 1/t, F_t lags a shrinking exploration std and the steps outgrow it).
+    """
 
     name = "npg-u"
     Hparams = NPGUHparams
@@ -84,13 +91,13 @@ class NPGU(ControlExploration, GPOMDP):
         d = self.theta.shape[1]
         self.fisher = np.zeros((self.n_trials, d, d))
         self._ridge = self.hparams["fisher_ridge"] * np.eye(d)  # λI of eq. (3)
+        self._rate = self.hparams["fisher_rate"]  # κ
 
     def precondition(self, eligibility):
-        t = (self.steps + 1).astype(float)[:, None, None]
+        rate = np.maximum(1.0 / (self.steps + 1).astype(float), self._rate)[:, None, None]  # 1/t, or κ once t > 1/κ
         outer = eligibility[:, :, None] * eligibility[:, None, :]
-        ridge = self._ridge
-        # eq. (3): F_t = (1 − 1/t) F_{t−1} + (1/t)(∇log π ∇log πᵀ + λI)
-        fisher = (1.0 - 1.0 / t) * self.fisher + (1.0 / t) * (outer + ridge)
+        # eq. (3): F_t = (1 − 1/t) F_{t−1} + (1/t)(∇log π ∇log πᵀ + λI), with max(1/t, κ) for 1/t
+        fisher = (1.0 - rate) * self.fisher + rate * (outer + self._ridge)
         natural = np.linalg.solve(fisher, eligibility[:, :, None])[:, :, 0]
         return natural, {"fisher": fisher}
 

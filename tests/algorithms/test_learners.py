@@ -211,7 +211,7 @@ def test_online_fisher_of_eq3_converges_to_the_true_fim_of_the_control_policy():
     """π_U = N(w s, d²) on the LQR: F = diag(E[s²]/d², 2/d²) + λI (the cross term E[ε s (ε² − d²)] = 0)."""
     w, d, ridge = -0.5, 0.5, 1e-3
     learner = make_learner("npg-u", controller_for("lqr"), generators(range(8)), task_defaults=tasks.get("lqr").learner_defaults,
-                           alpha=1e-12, init_mean=w, init_std=d, fisher_ridge=ridge)
+                           alpha=1e-12, init_mean=w, init_std=d, fisher_ridge=ridge, fisher_rate=0.0)
     run_lqr(learner, generators(range(100, 108)), 12_000)
     # s' = (1 + w)s + dξ + δ: stationary E[s²] = (d² + 0.5²)/(1 − (1 + w)²); truncation at ±4 is 5.6σ away
     mean_square_state = (d**2 + lqr.NOISE_STD**2) / (1 - (1 + w) ** 2)
@@ -219,6 +219,27 @@ def test_online_fisher_of_eq3_converges_to_the_true_fim_of_the_control_policy():
     estimate = learner.fisher.mean(axis=0)
     np.testing.assert_allclose(np.diag(estimate), np.diag(true_fisher), rtol=0.03)
     assert abs(estimate[0, 1]) < 0.03 * np.sqrt(true_fisher[0, 0] * true_fisher[1, 1])
+
+
+def _lqr_fisher(w, d, ridge):
+    mean_square_state = (d**2 + lqr.NOISE_STD**2) / (1 - (1 + w) ** 2)
+    return np.diag([mean_square_state / d**2, 2 / d**2]) + ridge * np.eye(2)
+
+
+@pytest.mark.parametrize("rate", [0.0, 2e-3])
+def test_the_fisher_forgets_at_rate_kappa_and_follows_a_shrunken_std(rate):
+    """The policy's std drops from 0.5 to 0.1 after 12 000 steps (the true F_ww grows 25×). After 3 000
+    more, F_t with κ = 2·10⁻³ (memory ≈ 500 steps) is the new policy's Fisher; eq. (3)'s 1/t is still the
+    time average of the two, (12 000 F_old + 3 000 F_new) / 15 000, one fifth of the new."""
+    w, ridge = -0.5, 1e-3
+    learner = make_learner("npg-u", controller_for("lqr"), generators(range(8)), task_defaults=tasks.get("lqr").learner_defaults,
+                           alpha=1e-12, init_mean=w, init_std=0.5, fisher_ridge=ridge, fisher_rate=rate)
+    _, s = run_lqr(learner, generators(range(100, 108)), 12_000)
+    learner.theta[:, 1] = 0.1  # D = 0.1
+    run_lqr(learner, generators(range(200, 208)), 3_000, state=s)
+    old, new = _lqr_fisher(w, 0.5, ridge), _lqr_fisher(w, 0.1, ridge)
+    expected = new if rate else (12_000 * old + 3_000 * new) / 15_000
+    np.testing.assert_allclose(np.diag(learner.fisher.mean(axis=0)), np.diag(expected), rtol=0.1)
 
 
 # ----------------------------------------------------------------------------- learning the LQR
