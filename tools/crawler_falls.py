@@ -12,7 +12,9 @@ asked for, with their own generators, so a trial is the same trajectory as in th
   states (control-based) or of μ (NPG(w)): what one window changed, step sizes and drift together;
 - dw_sum / dw_max: Σ‖Δw‖ and the largest single-step ‖Δw‖ (the controller-parameter part of θ);
 - std_min / std_max: the exploration stds at the window's start (of u for the control-based learners,
-  of w̃ for NPG(w)).
+  of w̃ for NPG(w));
+
+and, per trial, the greedy reward of its final mean controller (the run's greedy evaluation from rest).
 
     python tools/crawler_falls.py --learner npg-u --trials 4 --steps 30000 --seed 0 [--window 300]
         [--set KEY=VALUE] [--only 1 4] [--part-size 10] [--jobs 2] --out runs/falls/NAME
@@ -104,7 +106,7 @@ def run_part(config: RunConfig, trials: tuple[int, ...]) -> dict[str, np.ndarray
     if result["stopped"]:
         raise RuntimeError(f"trials {trials} stopped early: {result['stopped']}")
     return {"trials": np.array(trials), "window_reward": np.asarray(result["window_reward"], dtype=float),
-            **sizes.sizes}
+            "greedy_reward": np.asarray(result["greedy_average_reward"], dtype=float), **sizes.sizes}
 
 
 def _run_and_save(config: RunConfig, trials: tuple[int, ...], path: Path) -> str:
@@ -157,7 +159,17 @@ def summarise(parts: list[dict[str, np.ndarray]], config: RunConfig, lead: int =
             "trials_steady": int(steady.size),
             "crawling_windows_percentiles": population,
             "final_window_reward": {"mean": float(data["window_reward"][:, -1].mean()),
-                                    "per_trial": data["window_reward"][:, -1].tolist()}}
+                                    "per_trial": data["window_reward"][:, -1].tolist()},
+            "greedy_reward": {"mean": float(np.mean(data["greedy_reward"])), "per_trial": data["greedy_reward"].tolist(),
+                              "trials_below_gait": int(np.sum(data["greedy_reward"] < GAIT))}}
+
+
+def _write_summary(out: Path, chunks, config: RunConfig, hparams: dict) -> dict:
+    paths = [out / f"part-{c[0]:04d}.npz" for c in chunks]
+    parts = [dict(np.load(p)) for p in paths if p.exists()]
+    report = {**summarise(parts, config), "resolved_hparams": hparams, "complete": len(parts) == len(chunks)}
+    write_json(out / "summary.json", report)
+    return report
 
 
 def main(argv=None) -> int:
@@ -169,6 +181,7 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--window", type=int, default=0, help="steps per window (0: steps // 100, the run's)")
     parser.add_argument("--only", type=int, nargs="+", help="these trials of the run, not all of them")
+    parser.add_argument("--greedy-steps", type=int, default=-1, help="steps of the greedy evaluation (-1: the task's)")
     parser.add_argument("--part-size", type=int, default=10)
     parser.add_argument("--jobs", type=int, default=1)
     parser.add_argument("--out", type=Path, required=True)
@@ -190,7 +203,8 @@ def main(argv=None) -> int:
         if not all(0 <= k < args.trials for k in chosen):
             raise ValueError(f"--only {args.only}: trials are 0..{args.trials - 1}")
         config = RunConfig(task="crawler", learner=args.learner, steps=args.steps, trials=args.trials,
-                           seed=args.seed, hparams=overrides, window=args.window, workers=1, greedy_steps=0)
+                           seed=args.seed, hparams=overrides, window=args.window, workers=1,
+                           greedy_steps=args.greedy_steps)
         hparams = Plan.resolve(config).hparams.to_dict()  # bad values raise here
         args.out.mkdir(parents=True, exist_ok=True)
         stored = args.out / "config.json"
@@ -208,10 +222,12 @@ def main(argv=None) -> int:
         for line in pool.map(_run_and_save, [config] * len(todo), todo,
                              [args.out / f"part-{c[0]:04d}.npz" for c in todo]):
             print(line, flush=True)
-    parts = [dict(np.load(args.out / f"part-{c[0]:04d}.npz")) for c in chunks]
-    report = {**summarise(parts, config), "resolved_hparams": hparams}
-    write_json(args.out / "summary.json", report)
-    print(f"{config.learner} seed {config.seed}: {report['trials_fallen']} of {len(chosen)} trials fell")
+            report = _write_summary(args.out, chunks, config, hparams)  # after each part: what the parts so far hold
+    report = _write_summary(args.out, chunks, config, hparams)
+    greedy = report["greedy_reward"]
+    print(f"{config.learner} seed {config.seed}: {report['trials_fallen']} of {len(chosen)} trials fell; "
+          f"final window {report['final_window_reward']['mean']:.4f}, greedy {greedy['mean']:.4f} m/step "
+          f"({greedy['trials_below_gait']} greedy controllers below {GAIT})")
     for e in report["falls"]:
         print(f"  trial {e['trial']} at step {e['fall_window_end_step']}: peak {e['peak_before']:.4f}, "
               f"after {e['reward_after']:.4f}; KL per step max {max(e['kl_step_max']):.3g}, "

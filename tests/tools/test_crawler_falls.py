@@ -24,7 +24,7 @@ def _falls(*args: str) -> subprocess.CompletedProcess:
 def test_parts_are_the_runs_trials_and_a_rerun_skips_them(tmp_path, learner):
     out = tmp_path / "falls"
     args = ["--learner", learner, "--trials", "3", "--steps", "400", "--window", "40", "--seed", "5",
-            "--part-size", "2", "--out", str(out)]
+            "--greedy-steps", "50", "--part-size", "2", "--out", str(out)]
     first = _falls(*args)
     assert first.returncode == 0, first.stderr
     assert [line.split(":")[0] for line in first.stdout.splitlines() if line.startswith("trials ")] == [
@@ -32,8 +32,10 @@ def test_parts_are_the_runs_trials_and_a_rerun_skips_them(tmp_path, learner):
     parts = [np.load(out / name) for name in ("part-0000.npz", "part-0002.npz")]
     reward = np.concatenate([p["window_reward"] for p in parts])
     run = npgpe.train({"task": "crawler", "learner": learner, "steps": 400, "trials": 3, "seed": 5, "window": 40,
-                       "greedy_steps": 0})
+                       "greedy_steps": 50})
     np.testing.assert_array_equal(reward, run["curves"]["window_reward"])  # same trials, bit for bit
+    np.testing.assert_array_equal(np.concatenate([p["greedy_reward"] for p in parts]),
+                                  run["greedy_average_reward_per_trial"])
     for p in parts:
         for name in ("kl_step_max", "kl_step_sum", "kl_window", "dw_sum", "dw_max"):
             assert np.all(p[name] >= 0) and np.all(np.isfinite(p[name]))
