@@ -258,6 +258,7 @@ def lqr_runs():
     return runs
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("name", NAMES)
 def test_every_learner_improves_the_average_reward(lqr_runs, name):
     _, rewards = lqr_runs[name]
@@ -266,6 +267,7 @@ def test_every_learner_improves_the_average_reward(lqr_runs, name):
     assert last.mean() > 1.5 * lqr.EMPIRICAL_OPTIMUM
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("name", ["npg-w", "nac-u"])
 def test_npg_w_and_nac_u_reach_the_riccati_gain(lqr_runs, name):
     gains, _ = lqr_runs[name]
@@ -335,6 +337,7 @@ def test_bounded_npg_w_limits_the_relative_change_of_c_and_leaves_w_as_algorithm
 NOISE_GROWTH_LIMIT = 3.0
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("name", ["npg-w", "npg-u", "nac-u"])
 def test_crawler_defaults_do_not_inflate_exploration_under_action_independent_rewards(name):
     """r ~ N(0, 0.02²) whatever the action (the crawler's progress scale), s = [u_prev, 1]."""

@@ -277,6 +277,7 @@ def test_non_finite_reward_raises_diverged_error_and_changes_nothing(name):
 
 # ----------------------------------------------------------------------------- the command line
 
+@pytest.mark.heavy
 def test_a_method_trains_on_the_crawler_through_the_command_line(tmp_path):
     from npgpe.cli import main
 

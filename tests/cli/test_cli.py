@@ -176,6 +176,7 @@ def test_workers_give_identical_results(tmp_path, task):
     _assert_same_run(one, two)
 
 
+@pytest.mark.heavy
 def test_resume_after_kill_equals_uninterrupted_run(tmp_path):
     args = ["train", "--task", "crawler", "--learner", "npgpe", "--steps", "3000", "--trials", "2", "--seed", "3",
             "--workers", "1", "--checkpoint-every", "250", "--quiet"]

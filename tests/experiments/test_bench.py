@@ -48,6 +48,7 @@ def _rows(out: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(handle))
 
 
+@pytest.mark.heavy
 def test_cells_are_train_runs_on_the_held_out_seed(bench_dir, tmp_path):
     rows = _rows(bench_dir)
     assert [(r["learner"], r["status"], r["trials"], r["seed"]) for r in rows] == \
@@ -84,6 +85,7 @@ def _value_and_ci(cell: str) -> tuple[float, float, float]:
     return value, low, high
 
 
+@pytest.mark.heavy
 def test_report_tables_figures_and_kept_text(bench_dir, tmp_path):
     doc = tmp_path / "docs" / "LEADERBOARD.md"
     doc.parent.mkdir()
@@ -166,6 +168,7 @@ def test_the_choice_is_the_best_finite_point_and_never_a_diverged_one(tmp_path):
     assert bench.load_hparams(tmp_path / "table.json") == {"lqr": {"npg-w": grid[7], "ars": {}}}
 
 
+@pytest.mark.heavy
 def test_tune_writes_the_table_the_bench_reads(local_ray, tmp_path, capsys):
     out = tmp_path / "tune"
     argv = ["bench", "--tune", "--tasks", "lqr", "--methods", "npg-w", "--budget", "300", "--seeds", "2",
@@ -231,6 +234,7 @@ def test_bad_hparams_table_is_refused(tmp_path, capsys):
         assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.heavy
 def test_several_bench_directories_report_as_one(bench_dir, tmp_path, capsys):
     other = tmp_path / "other"
     assert main([*ARGV[:4], "npg-w-diag", *ARGV[5:], "--out", str(other)]) == 0
@@ -251,6 +255,7 @@ def test_several_bench_directories_report_as_one(bench_dir, tmp_path, capsys):
     assert "greedy_steps 7" in capsys.readouterr().err
 
 
+@pytest.mark.heavy
 def test_the_aggregate_covers_the_tasks_run_at_its_budget_and_names_the_methods_left_out(bench_dir, tmp_path):
     """A bench where a task is run at one budget only and a method on one task only (crawler3 at 100 000
     steps and PPO on the crawlers, in the leaderboard): the aggregate of a budget holds the tasks run at

@@ -199,6 +199,7 @@ def test_interquartile_mean_is_the_25_percent_trimmed_mean():
 
 
 # ----------------------------------------------------------------------------- on the cluster
+@pytest.mark.heavy
 def test_sweep_on_two_nodes_equals_one_by_one_runs(cluster, one_by_one, tmp_path):
     out = tmp_path / "sweep"
     report = sweep.run_sweep(_spec(), out, retries=0)
@@ -258,6 +259,7 @@ def _sweep_while_killing(cluster, spec, out, retries):
     return report
 
 
+@pytest.mark.heavy
 def test_a_killed_worker_is_retried_and_the_table_has_the_same_numbers(cluster, one_by_one, tmp_path):
     out = tmp_path / "sweep"
     report = _sweep_while_killing(cluster, _spec(), out, retries=2)
@@ -276,6 +278,7 @@ def test_a_cell_killed_past_its_retries_fails_with_the_reason_and_the_others_go_
     _assert_same_run(out / done["run_dir"], next(d for c, d in one_by_one.items() if c.startswith(done["cell"])))
 
 
+@pytest.mark.heavy
 def test_an_interrupted_sweep_resumes_without_rerunning_finished_cells(cluster, one_by_one, tmp_path):
     """`npgpe sweep` in its own process on the cluster, sent SIGTERM after 3 cells; the same cells again
     (here, from this process) run only those without a result."""
@@ -309,6 +312,7 @@ def test_an_interrupted_sweep_resumes_without_rerunning_finished_cells(cluster, 
     assert again["reused"] == 8 and again["ran"] == []
 
 
+@pytest.mark.heavy
 def test_a_lost_node_leaves_a_complete_table_with_the_same_numbers(cluster, one_by_one, tmp_path):
     """The worker node removed (its raylet and workers killed) while it runs cells; they are rerun on
     the head. Last in this file: the cluster has one node afterwards."""

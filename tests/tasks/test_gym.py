@@ -174,6 +174,7 @@ def test_a_suite_run_reports_returns_and_its_greedy_score_replays(tmp_path):
     assert np.array_equal(run.policy(s, trial=1), expected)
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("learner", ["npg-w", "nac-u", "ars", "cma-es"])
 def test_a_suite_run_resumed_from_its_checkpoint_equals_an_unbroken_run(tmp_path, learner):
     base = {"task": "hopper", "learner": learner, "trials": 2, "seed": 1, "window": 100, "greedy_steps": 0,
@@ -234,6 +235,7 @@ def test_the_cli_refuses_a_discrete_environment_in_one_line(tmp_path):
     assert "Discrete" in done.stderr and "Traceback" not in done.stderr and not (tmp_path / "r").exists()
 
 
+@pytest.mark.heavy
 def test_ars_improves_on_swimmer_within_a_small_budget():
     """ARS with the paper's Swimmer hyper-parameters (V1: no normaliser), 100 000 steps (50 iterations) on one fixed seed:
     the greedy return of the learned W beats the zero policy's on the same evaluation episodes."""
@@ -258,6 +260,7 @@ def test_a_gymnasium_run_records_its_robot_and_curves_to_rrd(tmp_path, task, bod
     assert bodies <= robot and (bodies or not robot)
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("learner", npgpe.learner_names(aliases=False))
 def test_every_learner_runs_on_a_suite_task(learner):
     """Episodes end in 300 steps of Hopper with every learner; a run ends finite or declared diverged

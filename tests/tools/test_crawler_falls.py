@@ -20,6 +20,7 @@ def _falls(*args: str) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=120)
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("learner", ["npg-u", "npg-w"])
 def test_parts_are_the_runs_trials_and_a_rerun_skips_them(tmp_path, learner):
     out = tmp_path / "falls"
@@ -48,6 +49,7 @@ def test_parts_are_the_runs_trials_and_a_rerun_skips_them(tmp_path, learner):
     assert json.loads((out / "summary.json").read_text()) == summary
 
 
+@pytest.mark.heavy
 def test_another_runs_parts_and_bad_input_are_one_line(tmp_path):
     out = tmp_path / "falls"
     assert _falls("--learner", "npg-u", "--trials", "1", "--steps", "40", "--window", "20", "--out", str(out)).returncode == 0

@@ -62,6 +62,7 @@ def _animate(*args) -> dict:
     return {k: (v if k in ("run", "ended") or v is None else float(v)) for k, v in found.groupdict().items()}
 
 
+@pytest.mark.heavy
 def test_best_is_the_highest_greedy_reward_over_every_run(tmp_path, headless_gl):
     a = _run_dir(tmp_path / "a", [[0.0] * 6] * 3, [0.01, 0.03, 0.02])
     b = _run_dir(tmp_path / "b", [[0.0] * 6] * 2, [0.025, 0.005])
@@ -76,6 +77,7 @@ def test_best_is_the_highest_greedy_reward_over_every_run(tmp_path, headless_gl)
     assert done.returncode == 2 and "outside 0..1" in done.stderr and not (tmp_path / "y.gif").exists()
 
 
+@pytest.mark.heavy
 def test_the_optimum_gait_moves_the_robot_by_the_sum_of_its_rewards(tmp_path, headless_gl):
     steps = 12
     run = _run_dir(tmp_path / "run", [OPTIMUM_W], [0.078])
@@ -111,6 +113,7 @@ def test_the_env_reward_is_the_torso_displacement_the_animation_shows():
     assert moved > 0.05 and total == pytest.approx(moved, abs=1e-9)
 
 
+@pytest.mark.heavy
 def test_standing_still_moves_nothing(tmp_path, headless_gl):
     run = _run_dir(tmp_path / "run", [[0.0] * 6], [0.0])
     shown = _animate(run, "--steps", "5", "--size", "32x24", "--out", tmp_path / "still.gif")
@@ -118,6 +121,7 @@ def test_standing_still_moves_nothing(tmp_path, headless_gl):
     assert abs(shown["speed"] * 5 * crawler.CONTROL_PERIOD) < 0.01
 
 
+@pytest.mark.heavy
 def test_the_tool_animates_a_trained_run_into_a_readable_looping_gif(tmp_path, headless_gl):
     run_dir = tmp_path / "run"
     npgpe.train({"task": "crawler", "agent": "npg-u", "steps": 40, "trials": 2, "workers": 1, "greedy_steps": 20},
@@ -184,6 +188,7 @@ def _by_hand(env_id: str, W, mean, std, steps: int, seed: int = 0) -> tuple[np.n
     return np.array(xs), t
 
 
+@pytest.mark.heavy
 def test_a_suite_run_is_animated_from_its_gymnasium_scene_on_its_normalised_state(tmp_path, headless_gl):
     rng = np.random.default_rng(3)
     W, mean, std = rng.normal(0, 0.3, (2, 8)), rng.normal(0, 0.1, 8), rng.uniform(0.5, 2.0, 8)
@@ -202,6 +207,7 @@ def test_a_suite_run_is_animated_from_its_gymnasium_scene_on_its_normalised_stat
     assert frames[0].std() > 0 and np.abs(frames[-1][12:] - frames[0][12:]).mean() > 0.5
 
 
+@pytest.mark.heavy
 def test_a_fall_ends_the_animation_and_frames_keep_real_time(tmp_path, headless_gl):
     rng = np.random.default_rng(0)
     W, mean, std = rng.normal(0, 1.0, (3, 11)), np.zeros(11), np.ones(11)  # strong random gains: Hopper falls

@@ -22,6 +22,7 @@ def _tool(script: str, *args: str) -> subprocess.CompletedProcess:
                           text=True, timeout=300)
 
 
+@pytest.mark.heavy
 def test_short_horizon_read_from_long_run_equals_a_short_run(tmp_path):
     """The study trains only the long run; its "at short" numbers must be what a short run reports."""
     out = tmp_path / "horizon.json"
@@ -65,6 +66,7 @@ def _internals(tmp_path, agent: str, steps: int, window: int) -> dict:
     return json.loads(out.read_text())["runs"][0]
 
 
+@pytest.mark.heavy
 def test_learner_internals_follows_the_runner_and_counts_nac_updates(tmp_path):
     """Its run is the runner's (same curve and final average, bit for bit); NAC(u) moves θ at most once per
     two angle checks, the GPOMDP learners every step."""

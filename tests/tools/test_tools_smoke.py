@@ -20,6 +20,7 @@ def _run(script: str, *args: str) -> None:
                    capture_output=True, text=True, timeout=60)
 
 
+@pytest.mark.heavy
 def test_bench_natural_gradient_tiny(tmp_path):
     out_json, out_png = tmp_path / "cost.json", tmp_path / "cost.png"
     _run("bench_natural_gradient.py", "--sizes", "2", "3", "--batch", "3", "--repeats", "3", "--min-time", "0.001",
@@ -34,6 +35,7 @@ def test_bench_natural_gradient_tiny(tmp_path):
     assert out_png.stat().st_size > 0
 
 
+@pytest.mark.heavy
 def test_fig2_lqr_tiny(tmp_path):
     out_json = tmp_path / "fig2.json"
     _run("fig2_lqr.py", "--trials", "3", "--steps", "100", "--workers", "1", "--out-json", str(out_json),
@@ -101,6 +103,7 @@ def test_crawler_plateau_tiny(tmp_path):
     assert abs(rows[0]["max"]) < 1e-9 and rows[0]["above_0.001"] == 0.0  # w = 0 holds the arm still
 
 
+@pytest.mark.heavy
 def test_leaderboard_pilot_tiny(tmp_path):
     out_json = tmp_path / "pilot.json"
     _run("leaderboard_pilot.py", "--methods", "snes", "fd", "--spreads", "0.2", "2", "--trials", "1", "--steps", "400",
@@ -116,6 +119,7 @@ def test_leaderboard_pilot_tiny(tmp_path):
                                             "hparams": best["hparams"]}
 
 
+@pytest.mark.heavy
 def test_fig4_crawler_tiny_reports_the_paired_gain_of_the_longer_run(tmp_path):
     """The horizon rows of tools/fig4_crawler.py: each trial's whole-run final minus its first-H final, whose
     mean must equal the difference of the two reported means (computed separately from the curves)."""
@@ -135,6 +139,7 @@ def test_fig4_crawler_tiny_reports_the_paired_gain_of_the_longer_run(tmp_path):
             assert row["trials_losing_to_full_run"] == int((full < short).sum())
 
 
+@pytest.mark.heavy
 def test_crawler_optimum_tiny_on_crawler3_scores_its_controller_as_the_dm_control_env_does(tmp_path,
                                                                                            perceptron_rewards):
     """The three-link task's optimum search: 12 weights, and the reported reward is the one the
@@ -155,6 +160,7 @@ def test_crawler_optimum_tiny_on_crawler3_scores_its_controller_as_the_dm_contro
     assert result["objective_average_reward"] == pytest.approx(np.mean(rewards[5:35]), rel=1e-9, abs=1e-12)
 
 
+@pytest.mark.heavy
 def test_bench_cost_ladder_tiny(tmp_path):
     """Two rungs, two learners, K = 1 and 2: a physics row and a learner row per cell, a cell over its
     memory bound reported as skipped, a slope fitted over the rungs, the plot written, resumable."""
@@ -193,6 +199,7 @@ def test_bench_cost_ladder_tiny(tmp_path):
     assert bad.returncode == 2 and "nope" in bad.stderr and "Traceback" not in bad.stderr
 
 
+@pytest.mark.heavy
 def test_ars_summary_pools_every_trial_of_every_run(tmp_path):
     import npgpe
 

@@ -77,6 +77,7 @@ def test_friction_variant_changes_only_the_tip(tmp_path):
     np.testing.assert_array_equal(model.actuator_gainprm, default.actuator_gainprm)
 
 
+@pytest.mark.heavy
 def test_the_study_reports_the_tuned_alpha_on_the_held_out_seed(tmp_path):
     out, doc = tmp_path / "variants.json", tmp_path / "VARIANTS.md"
     doc.write_text(f"# Notes\n\nkept above\n\n{TABLE_START}\nold table\n{TABLE_END}\n\nkept below\n")

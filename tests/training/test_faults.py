@@ -197,6 +197,7 @@ def test_finished_run_resumed_with_the_same_arguments_says_so(tmp_path, capsys, 
     assert _snapshot(out) == before
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("workers", [1, 2])
 def test_larger_steps_extend_a_finished_run_to_the_bytes_of_a_longer_run(tmp_path, workers):
     short, reference = tmp_path / "short", tmp_path / "reference"
@@ -258,6 +259,7 @@ def _assert_write_failure(done: subprocess.CompletedProcess, paths: list[Path], 
     assert any(line.startswith(f"error: cannot write {path}: {strerror}") for path in paths), line
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("workers", [1, 2])
 def test_a_full_disk_while_recording_is_one_line_and_keeps_the_last_checkpoint(tmp_path, small_fs, workers):
     """The rrd (190 kB of geometry, then 0.6 kB a step) fills a 512 kB filesystem after a few hundred
@@ -374,6 +376,7 @@ def uninterrupted(tmp_path_factory) -> Path:
     (signal.SIGTERM, 1), (signal.SIGINT, 2),
     pytest.param(signal.SIGTERM, 2, marks=pytest.mark.slow), pytest.param(signal.SIGINT, 1, marks=pytest.mark.slow),
 ], ids=["TERM-w1", "INT-w2", "TERM-w2", "INT-w1"])
+@pytest.mark.heavy
 def test_a_signal_checkpoints_and_resume_loses_no_work(tmp_path, uninterrupted, signum, workers):
     """A real signal to a real process (SIGTERM to it, as ``kill`` sends; SIGINT to its process group, as
     Ctrl-C does, so the workers get it too): exit 128 + signal, a checkpoint of every worker at the
@@ -404,6 +407,7 @@ def test_a_signal_checkpoints_and_resume_loses_no_work(tmp_path, uninterrupted, 
 
 
 # ----------------------------------------------------------------------------- 6. a worker killed
+@pytest.mark.heavy
 def test_a_killed_worker_ends_the_run_with_its_checkpoints_and_resume_loses_no_work(tmp_path):
     """SIGKILL to one worker process (as the out-of-memory killer sends): the run ends at once with one
     line naming the trials and exit 75, the other worker checkpoints and stops, and --resume ends with the

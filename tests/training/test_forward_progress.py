@@ -60,6 +60,7 @@ def test_zero_controller_does_not_move():
     assert abs(evaluate("crawler", np.zeros(6), 500)) < 1e-9
 
 
+@pytest.mark.heavy
 def test_npgw_crawler_moves_forward(npgw_crawler):
     final = npgw_crawler["final_average_reward"]
     assert not npgw_crawler["diverged"]
@@ -97,6 +98,7 @@ NACU_FINAL_THRESHOLD, NACU_GREEDY_THRESHOLD = 0.0142, 0.070
 NPGW_DEFAULTS_FINAL_THRESHOLD, NPGW_DEFAULTS_GAIN_THRESHOLD = 0.0019, 0.0032
 
 
+@pytest.mark.heavy
 def test_nacu_with_the_crawler_defaults_learns_to_crawl():
     result = train_all(RunConfig(task="crawler", learner="nac-u", steps=8000, trials=8, seed=0, workers=1, greedy_steps=300))
     assert result["hparams"]["critic_ridge"] == 0.1  # the ridge that stops the actor's runaway in w
@@ -106,6 +108,7 @@ def test_nacu_with_the_crawler_defaults_learns_to_crawl():
     assert speed.mean() > NACU_GREEDY_THRESHOLD, f"greedy {speed.mean():.3f} m/s, per trial {speed.round(3)}"
 
 
+@pytest.mark.heavy
 def test_npgw_with_the_crawler_defaults_moves_forward():
     result = train_all(RunConfig(task="crawler", learner="npg-w", steps=8000, trials=16, seed=0, workers=1, greedy_steps=0))
     assert result["hparams"]["alpha"] == 0.1  # the α that keeps NPG(w) from decaying by 100 000 steps

@@ -43,6 +43,7 @@ def _flat(observation) -> np.ndarray:
     ("crawler", {"control_period": 0.4, "observation": "command", "sensor_noise": 0.05, "time_limit": 30.0}, 13),
     ("crawler3", {"control_period": 0.1, "observation": "command"}, 0),
 ])
+@pytest.mark.heavy
 def test_dm_control_environment_and_batched_trials_agree_bit_for_bit(name, options, restarts):
     """1000 steps of the same random actions: the same observations and rewards, in the dm_env loop."""
     seeds = [3, 4]

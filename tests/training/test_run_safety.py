@@ -79,6 +79,7 @@ def test_a_pickle_planted_in_a_checkpoint_runs_nothing_and_the_resume_is_one_lin
     assert not marker.exists()
 
 
+@pytest.mark.heavy
 def test_a_planted_pycma_state_resumed_by_a_real_process_runs_nothing(tmp_path):
     out, marker = tmp_path / "run", tmp_path / "created-by-the-payload"
     args = [*CLI, "train", "--task", "lqr", "--learner", "cma-es", "--trials", "2", "--seed", "1", "--quiet",
@@ -126,6 +127,7 @@ def _stop(proc: subprocess.Popen, sig=signal.SIGKILL) -> None:
 
 @pytest.mark.parametrize("second", [["--force"], ["--resume"], ["--seed", "5", "--force"]],
                          ids=["force", "resume", "another-run-forced"])
+@pytest.mark.heavy
 def test_a_second_writer_of_a_running_run_is_refused_and_changes_nothing(tmp_path, capsys, second):
     out = tmp_path / "run"
     first = _start_long_train(out)
@@ -146,6 +148,7 @@ def test_a_second_writer_of_a_running_run_is_refused_and_changes_nothing(tmp_pat
         _stop(first)
 
 
+@pytest.mark.heavy
 def test_a_lock_left_by_kill_9_is_taken_over_and_the_run_resumes(tmp_path, capsys):
     out = tmp_path / "run"
     first = _start_long_train(out, "--steps", "20000")
@@ -158,6 +161,7 @@ def test_a_lock_left_by_kill_9_is_taken_over_and_the_run_resumes(tmp_path, capsy
     assert _lock_text(out) == ""  # free: names no one
 
 
+@pytest.mark.heavy
 def test_two_trains_started_together_on_a_fresh_directory_leave_one_run(tmp_path):
     out = tmp_path / "run"
     args = [*CLI, "train", "--quiet", "--out", str(out), "--task", "lqr", "--learner", "npg-w", "--steps", "3000",
@@ -419,6 +423,7 @@ def test_a_pycma_state_with_nan_or_a_shadowed_method_is_refused_before_it_runs(t
     _refused(capsys, resume, "would shadow the method")
 
 
+@pytest.mark.heavy
 def test_pycma_checkpoints_are_the_same_bytes_from_two_processes(tmp_path):
     """pycma keys its archives by Python's salted hash: written by rank, the bytes do not depend on it."""
     runs = []
