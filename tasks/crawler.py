@@ -215,7 +215,10 @@ LEARNER_DEFAULTS = {
     "npg-w-bounded": {"alpha": 0.1, "init_std": 1.0},  # npg-w's, with the bound
     "npg-w-diag": {"alpha": 0.1, "init_std": 1.0},
     "vpg-w": {"alpha": 1e-3, "init_std": 1.0},
-    "npg-u": {"alpha": 0.1, "init_std": 0.2},
+    # fisher_rate κ = 0.01 (beyond the paper): with eq. (3)'s 1/t the Fisher lags the shrinking std and a
+    # burst of outsized steps throws a trial off its gait; κ tuned on seed 7 of {0, 1e-3, 1e-2, 3e-2, 0.1},
+    # 12 trials × 100 000 steps (docs/FALLS.md)
+    "npg-u": {"alpha": 0.1, "init_std": 0.2, "fisher_rate": 0.01},
     "vpg-u": {"alpha": 1e-3, "init_std": 0.2},
     # critic_ridge: at 1e-6 the compatible weights of the saturated sigmoid's vanishing features are
     # unregularised and ‖w‖ runs away (≈ 7000 by 100 000 steps) as the reward declines (docs/HORIZON.md)

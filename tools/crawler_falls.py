@@ -18,10 +18,11 @@ and, per trial, the greedy reward of its final mean controller (the run's greedy
 
     python tools/crawler_falls.py --learner npg-u --trials 4 --steps 30000 --seed 0 [--window 300]
         [--set KEY=VALUE] [--only 1 4] [--part-size 10] [--jobs 2] --out runs/falls/NAME
+    python tools/crawler_falls.py --compare BEFORE AFTER     # the paired table of two measurements
 
 Resumable: the trials run in parts of ``--part-size``; each part's numbers land in
 ``OUT/part-<first trial>.npz`` when it finishes, and a rerun with the same arguments skips the parts
-already there. ``OUT/summary.json`` holds every fall with the sizes above for its windows, and the
+already there (``--summary-only`` summarises the parts there and runs nothing). ``OUT/summary.json`` holds every fall with the sizes above for its windows, and the
 same sizes over the windows of the trials that never fell which follow a window with a gait (their
 50th, 99th and 100th percentiles): how large an update made while crawling usually is.
 """
@@ -136,6 +137,8 @@ def summarise(parts: list[dict[str, np.ndarray]], config: RunConfig, lead: int =
     """The falls with their windows' sizes, against every window of the trials that never fell."""
     data = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
     found = falls(data["window_reward"])
+    tail = max(1, data["window_reward"].shape[1] // 10)
+    final = data["window_reward"][:, -tail:].mean(axis=1)  # the run's final average reward when windows tile it
     fallen = {f["row"] for f in found}
     steady = np.array([k for k in range(data["trials"].size) if k not in fallen], dtype=int)
     # the windows of the trials that never fell, each following a window with a gait: updates made while crawling
@@ -158,10 +161,11 @@ def summarise(parts: list[dict[str, np.ndarray]], config: RunConfig, lead: int =
             "trials_measured": data["trials"].tolist(), "falls": events, "trials_fallen": len(fallen),
             "trials_steady": int(steady.size),
             "crawling_windows_percentiles": population,
-            "final_window_reward": {"mean": float(data["window_reward"][:, -1].mean()),
-                                    "per_trial": data["window_reward"][:, -1].tolist()},
-            "greedy_reward": {"mean": float(np.mean(data["greedy_reward"])), "per_trial": data["greedy_reward"].tolist(),
-                              "trials_below_gait": int(np.sum(data["greedy_reward"] < GAIT))}}
+            "final_average_reward": {"mean": float(final.mean()), "per_trial": final.tolist(),
+                                     "definition": f"mean reward of the last {tail} windows (10 % of the run)"},
+            "greedy_reward": None if "greedy_reward" not in data else {  # parts measured before greedy was
+                "mean": float(np.mean(data["greedy_reward"])), "per_trial": data["greedy_reward"].tolist(),
+                "trials_below_gait": int(np.sum(data["greedy_reward"] < GAIT))}}
 
 
 def _write_summary(out: Path, chunks, config: RunConfig, hparams: dict) -> dict:
@@ -172,9 +176,41 @@ def _write_summary(out: Path, chunks, config: RunConfig, hparams: dict) -> dict:
     return report
 
 
+def compare(before: Path, after: Path) -> str:
+    """A markdown table of two measurements of the same trials (e.g. a remedy off and on), paired per trial."""
+    rows, data = [], []
+    for out in (before, after):
+        stored = json.loads((out / "config.json").read_text())
+        config = RunConfig(**stored["run"])
+        chunks = [tuple(stored["trials"][a:a + stored["part_size"]]) for a in range(0, len(stored["trials"]), stored["part_size"])]
+        parts = [dict(np.load(out / f"part-{c[0]:04d}.npz")) for c in chunks if (out / f"part-{c[0]:04d}.npz").exists()]
+        data.append((out.name, stored["hparams"], summarise(parts, config)))
+    n = min(len(d[2]["trials_measured"]) for d in data)
+    finals = [np.array(d[2]["final_average_reward"]["per_trial"][:n]) for d in data]
+    greedy = [np.array(d[2]["greedy_reward"]["per_trial"][:n]) for d in data]
+    lines = [f"Trials 0–{n - 1} of both (paired):", "",
+             "| measurement | falls (trial at step, window KL) | final average reward | greedy reward | greedy below 0.02 "
+             "| window KL of crawling windows: median / 99th pct / max |", "|---|---|---|---|---|---|"]
+    for (name, _, report), final, green in zip(data, finals, greedy):
+        falls_here = [f"{e['trial']} at {e['fall_window_end_step']}, {max(e['kl_window']):.3g}"
+                      for e in report["falls"] if e["trial"] < n]
+        kl = report["crawling_windows_percentiles"]["kl_window"]
+        kl = "—" if kl[50] is None else f"{kl[50]:.3g} / {kl[99]:.3g} / {kl[100]:.3g}"
+        lines.append(f"| {name} | {len(falls_here)}: {'; '.join(falls_here) or '—'} | {mean_se(final)} | {mean_se(green)} "
+                     f"| {int(np.sum(green < GAIT))} | {kl} |")
+    diff_final, diff_greedy = finals[1] - finals[0], greedy[1] - greedy[0]
+    lines += ["", f"Paired, second minus first: final {mean_se(diff_final)} (higher in {int(np.sum(diff_final > 0))} of {n} "
+              f"trials), greedy {mean_se(diff_greedy)} (m per agent step)."]
+    return "\n".join(lines)
+
+
+def mean_se(x: np.ndarray) -> str:
+    return f"{np.mean(x):.4f} ± {np.std(x, ddof=1) / np.sqrt(len(x)):.4f}"
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--learner", required=True, choices=learner_names())
+    parser.add_argument("--learner", choices=learner_names(), help="required unless --summary-only")
     parser.add_argument("--set", action="append", default=[], help="KEY=VALUE, a learner hyper-parameter")
     parser.add_argument("--trials", type=int, default=4)
     parser.add_argument("--steps", type=int, default=30000)
@@ -184,8 +220,20 @@ def main(argv=None) -> int:
     parser.add_argument("--greedy-steps", type=int, default=-1, help="steps of the greedy evaluation (-1: the task's)")
     parser.add_argument("--part-size", type=int, default=10)
     parser.add_argument("--jobs", type=int, default=1)
-    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--out", type=Path, help="the measurement's directory (required unless --compare)")
+    parser.add_argument("--summary-only", action="store_true", help="summarise the parts already in --out, run nothing")
+    parser.add_argument("--compare", type=Path, nargs=2, metavar=("BEFORE", "AFTER"),
+                        help="print the paired table of two measurements of the same trials, run nothing")
     args = parser.parse_args(argv)
+    if args.compare:
+        try:
+            print(compare(*args.compare))
+        except (ValueError, OSError, KeyError, TypeError) as error:
+            print(f"crawler_falls: error: {error}", file=sys.stderr)
+            return 2
+        return 0
+    if args.out is None or (args.learner is None and not args.summary_only):
+        parser.error("--out and --learner are required (--learner not with --summary-only)")
     overrides = {}
     for item in args.set:
         key, eq, value = item.partition("=")
@@ -197,27 +245,36 @@ def main(argv=None) -> int:
         except ValueError:
             overrides[key] = value
     try:
+        if args.summary_only:
+            stored = json.loads((args.out / "config.json").read_text())
+            config, hparams = RunConfig(**stored["run"]), stored["hparams"]
+            chosen, args.part_size = stored["trials"], stored["part_size"]
+            overrides = None
         if args.part_size < 1 or args.jobs < 1:
             raise ValueError("--part-size and --jobs must be ≥ 1")
-        chosen = sorted(set(args.only)) if args.only else list(range(args.trials))
-        if not all(0 <= k < args.trials for k in chosen):
-            raise ValueError(f"--only {args.only}: trials are 0..{args.trials - 1}")
-        config = RunConfig(task="crawler", learner=args.learner, steps=args.steps, trials=args.trials,
-                           seed=args.seed, hparams=overrides, window=args.window, workers=1,
-                           greedy_steps=args.greedy_steps)
-        hparams = Plan.resolve(config).hparams.to_dict()  # bad values raise here
-        args.out.mkdir(parents=True, exist_ok=True)
-        stored = args.out / "config.json"
-        measured = {"run": asdict(config), "hparams": hparams, "trials": chosen, "part_size": args.part_size}
-        if not stored.exists():
-            write_json(stored, measured)
-        if json.loads(stored.read_text()) != measured:
-            raise ValueError(f"{args.out} holds parts of another run (its config.json differs)")
-    except (ValueError, OSError) as error:
+        if overrides is not None:
+            chosen = sorted(set(args.only)) if args.only else list(range(args.trials))
+            if not all(0 <= k < args.trials for k in chosen):
+                raise ValueError(f"--only {args.only}: trials are 0..{args.trials - 1}")
+            config = RunConfig(task="crawler", learner=args.learner, steps=args.steps, trials=args.trials,
+                               seed=args.seed, hparams=overrides, window=args.window, workers=1,
+                               greedy_steps=args.greedy_steps)
+            hparams = Plan.resolve(config).hparams.to_dict()  # bad values raise here
+            args.out.mkdir(parents=True, exist_ok=True)
+            stored = args.out / "config.json"
+            measured = {"run": asdict(config), "hparams": hparams, "trials": chosen, "part_size": args.part_size}
+            if not stored.exists():
+                write_json(stored, measured)
+            if json.loads(stored.read_text()) != measured:
+                raise ValueError(f"{args.out} holds parts of another run (its config.json differs)")
+    except (ValueError, OSError, KeyError, TypeError) as error:
         print(f"crawler_falls: error: {error}", file=sys.stderr)
         return 2
     chunks = [tuple(chosen[a:a + args.part_size]) for a in range(0, len(chosen), args.part_size)]
-    todo = [c for c in chunks if not (args.out / f"part-{c[0]:04d}.npz").exists()]
+    todo = [] if args.summary_only else [c for c in chunks if not (args.out / f"part-{c[0]:04d}.npz").exists()]
+    if not any((args.out / f"part-{c[0]:04d}.npz").exists() for c in chunks) and not todo:
+        print(f"crawler_falls: error: {args.out} holds no part yet", file=sys.stderr)
+        return 2
     with ProcessPoolExecutor(args.jobs, mp_context=get_context("forkserver")) as pool:
         for line in pool.map(_run_and_save, [config] * len(todo), todo,
                              [args.out / f"part-{c[0]:04d}.npz" for c in todo]):
@@ -225,9 +282,11 @@ def main(argv=None) -> int:
             report = _write_summary(args.out, chunks, config, hparams)  # after each part: what the parts so far hold
     report = _write_summary(args.out, chunks, config, hparams)
     greedy = report["greedy_reward"]
-    print(f"{config.learner} seed {config.seed}: {report['trials_fallen']} of {len(chosen)} trials fell; "
-          f"final window {report['final_window_reward']['mean']:.4f}, greedy {greedy['mean']:.4f} m/step "
-          f"({greedy['trials_below_gait']} greedy controllers below {GAIT})")
+    print(f"{config.learner} seed {config.seed}: {report['trials_fallen']} of {len(report['trials_measured'])} trials fell"
+          f"{'' if report['complete'] else f' ({len(chosen)} asked for)'}; "
+          f"final {report['final_average_reward']['mean']:.4f} m/step" + (
+              "" if greedy is None else
+              f", greedy {greedy['mean']:.4f} ({greedy['trials_below_gait']} greedy controllers below {GAIT})"))
     for e in report["falls"]:
         print(f"  trial {e['trial']} at step {e['fall_window_end_step']}: peak {e['peak_before']:.4f}, "
               f"after {e['reward_after']:.4f}; KL per step max {max(e['kl_step_max']):.3g}, "

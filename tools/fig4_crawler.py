@@ -1,7 +1,8 @@
 """Figure 4 of the paper on the crawler: NPG(w) vs NPG(u) and NAC(u), and the controller paths.
 
 Every learner runs through ``npgpe.training.train_all`` with its crawler defaults
-(``npgpe.default_hparams(name, "crawler")``, set by tools/tune_crawler.py), the same
+(``npgpe.default_hparams(name, "crawler")``, set by tools/tune_crawler.py) as the paper defines it
+(``PAPER``: NPG(u)'s Fisher by eq. (3)'s 1/t, not the crawler default's κ of docs/FALLS.md), the same
 seed for all three (report seed, never a tuning seed) and so the same trial index → same
 generators spawned per trial.
 
@@ -52,6 +53,7 @@ NAMES = {"npg-w": "NPG(w)", "npg-u": "NPG(u)", "nac-u": "NAC(u)"}
 COLORS = {"npg-w": "C3", "npg-u": "C0", "nac-u": "C2"}
 OPTIMUM_FILE = ROOT / "docs/results/crawler_optimum.json"
 INPUTS = ("o1", "o2", "1")
+PAPER = {"npg-u": {"fisher_rate": 0.0}}  # the paper's learners: eq. (3) averages with 1/t
 
 
 def normalised_path(param_path: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -76,7 +78,8 @@ def run_all(trials: int, steps: int, workers: int, seed: int) -> dict:
     results = {}
     for agent in AGENTS:
         config = runner.RunConfig(task="crawler", learner=agent, steps=steps, trials=trials, seed=seed,
-                                  hparams=default_hparams(agent, "crawler"), workers=workers)
+                                  hparams={**default_hparams(agent, "crawler"), **PAPER.get(agent, {})},
+                                  workers=workers)
         started = time.perf_counter()
         results[agent] = runner.train_all(config)
         results[agent]["tool_wall_seconds"] = time.perf_counter() - started

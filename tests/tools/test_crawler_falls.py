@@ -47,6 +47,10 @@ def test_parts_are_the_runs_trials_and_a_rerun_skips_them(tmp_path, learner):
     again = _falls(*args)
     assert again.returncode == 0 and not any(line.startswith("trials ") for line in again.stdout.splitlines())
     assert json.loads((out / "summary.json").read_text()) == summary
+    assert _falls("--out", str(out), "--summary-only").returncode == 0
+    assert json.loads((out / "summary.json").read_text()) == summary
+    table = _falls("--compare", str(out), str(out))
+    assert table.returncode == 0 and "final 0.0000 ± 0.0000 (higher in 0 of 3 trials)" in table.stdout, table.stdout
 
 
 @pytest.mark.heavy
