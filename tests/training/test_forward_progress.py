@@ -12,6 +12,9 @@ thresholds set at half the lowest measured over seeds 0-3.
 Fast, the long-horizon defaults of NAC(u) and NPG(w) on the crawler: each learns within 8000 steps
 (thresholds at half the lowest measured over seeds 0-3).
 
+Heavy: the README run's trial 3 falls to a standstill with the paper's eq. (3) and keeps crawling with
+the crawler default's forgetting Fisher (κ = 0.01, docs/FALLS.md).
+
 Slow (``-m slow``): over 10 seeds NPG(u)'s mean final average reward on the crawler exceeds
 NPG(w)'s (same budget; the paper claims the opposite, which we do not reproduce), and on the LQR NPG(w) brings the trial-mean gain within 0.05 of the
 Riccati gain w* for good in fewer steps than VPG(u).
@@ -180,3 +183,30 @@ def test_npgw_reaches_riccati_gain_before_vpgu():
     assert np.all(np.isfinite(w)), f"NPG(w) did not reach w* within {SLOW_LQR_STEPS} steps: {w.tolist()}"
     # inf (never within the budget) counts as more than any finite step
     assert np.median(w) < np.median(u) and np.mean(w < u) >= 0.8, f"NPG(w) {w.tolist()} vs VPG(u) {u.tolist()}"
+
+
+# ----------------------------------------------------------------------------- the README run's fall (docs/FALLS.md)
+def _window_rewards_of_one_trial(trial: int, hparams: dict, steps: int) -> np.ndarray:
+    from dataclasses import replace
+
+    from npgpe.training import Plan, train_chunk
+    config = RunConfig(task="crawler", learner="npg-u", steps=steps, trials=4, seed=0, hparams=hparams, workers=1,
+                       window=300, greedy_steps=0)  # the README run's trials and windows, shorter
+    plan = replace(Plan.resolve(config), chunks=((trial,),))  # one trial alone, on its own generators
+    return np.asarray(train_chunk(plan)["window_reward"])[0]
+
+
+def _fell(reward: np.ndarray) -> bool:
+    """A fall: a window below 0.005 m/step after one above 0.02 (docs/FALLS.md)."""
+    above = np.flatnonzero(reward > 0.02)
+    return bool(above.size) and bool(np.any(reward[above[0]:] < 0.005))
+
+
+@pytest.mark.heavy
+def test_the_readme_runs_fallen_trial_keeps_its_gait_with_the_forgetting_fisher():
+    """Seed 0, trial 3 of the README's run: with the paper's eq. (3) (κ = 0) it crawls at ≈ 0.04 m/step
+    and falls to a standstill at 19 500 steps; with the crawler default κ = 0.01 it keeps crawling."""
+    paper = _window_rewards_of_one_trial(3, {"fisher_rate": 0.0}, 21000)
+    assert _fell(paper), paper
+    default = _window_rewards_of_one_trial(3, {}, 21000)
+    assert not _fell(default) and default[-10:].mean() > 0.03, default
