@@ -41,6 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from npgpe.algorithms import learner_names
+from npgpe.cli.common import setting
 from npgpe.algorithms.base import from_upper_entries
 from npgpe.algorithms.distributions import gaussian_kl, unflatten_cholesky
 from npgpe.training import Callback, Plan, RunConfig, train_chunk
@@ -234,16 +235,11 @@ def main(argv=None) -> int:
         return 0
     if args.out is None or (args.learner is None and not args.summary_only):
         parser.error("--out and --learner are required (--learner not with --summary-only)")
-    overrides = {}
-    for item in args.set:
-        key, eq, value = item.partition("=")
-        if not eq or not key:
-            print(f"crawler_falls: error: --set {item!r} must look like KEY=VALUE", file=sys.stderr)
-            return 2
-        try:
-            overrides[key] = float(value)
-        except ValueError:
-            overrides[key] = value
+    try:
+        overrides = dict(setting(item) for item in args.set)  # the CLI's KEY=VALUE parsing
+    except argparse.ArgumentTypeError as error:
+        print(f"crawler_falls: error: --set: {error}", file=sys.stderr)
+        return 2
     try:
         if args.summary_only:
             stored = json.loads((args.out / "config.json").read_text())

@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from npgpe.algorithms import learner_names
+from npgpe.cli.common import setting
 from npgpe.experiments.stats import mean_se
 from npgpe.training import Callback, Plan, RunConfig, train_chunk
 from npgpe.training.rundir import write_json
@@ -134,16 +135,11 @@ def main(argv=None) -> int:
     parser.add_argument("--window", type=int, default=2000)
     parser.add_argument("--out", type=Path, default=ROOT / "docs/results/learner_internals.json")
     args = parser.parse_args(argv)
-    overrides = {}
-    for item in args.set:
-        key, eq, value = item.partition("=")
-        if not eq or not key:
-            print(f"learner_internals: error: --set {item!r} must look like KEY=VALUE", file=sys.stderr)
-            return 2
-        try:
-            overrides[key] = float(value)
-        except ValueError:
-            overrides[key] = value
+    try:
+        overrides = dict(setting(item) for item in args.set)  # the CLI's KEY=VALUE parsing
+    except argparse.ArgumentTypeError as error:
+        print(f"learner_internals: error: --set: {error}", file=sys.stderr)
+        return 2
     if args.trials < 2 or args.window < 1 or args.steps < args.window or args.steps % args.window:
         print("learner_internals: error: need --trials ≥ 2 and --steps a positive multiple of --window",
               file=sys.stderr)
