@@ -169,9 +169,21 @@ def summarise(parts: list[dict[str, np.ndarray]], config: RunConfig, lead: int =
                 "trials_below_gait": int(np.sum(data["greedy_reward"] < GAIT))}}
 
 
+def _chunks(trials: list[int], part_size: int) -> list[tuple[int, ...]]:
+    return [tuple(trials[a:a + part_size]) for a in range(0, len(trials), part_size)]
+
+
+def _part_path(out: Path, chunk: tuple[int, ...]) -> Path:
+    return out / f"part-{chunk[0]:04d}.npz"
+
+
+def _parts(out: Path, chunks) -> list[dict[str, np.ndarray]]:
+    """The parts of ``chunks`` already measured in ``out``."""
+    return [dict(np.load(_part_path(out, c))) for c in chunks if _part_path(out, c).exists()]
+
+
 def _write_summary(out: Path, chunks, config: RunConfig, hparams: dict) -> dict:
-    paths = [out / f"part-{c[0]:04d}.npz" for c in chunks]
-    parts = [dict(np.load(p)) for p in paths if p.exists()]
+    parts = _parts(out, chunks)
     report = {**summarise(parts, config), "resolved_hparams": hparams, "complete": len(parts) == len(chunks)}
     write_json(out / "summary.json", report)
     return report
@@ -183,8 +195,7 @@ def compare(before: Path, after: Path) -> str:
     for out in (before, after):
         stored = json.loads((out / "config.json").read_text())
         config = RunConfig(**stored["run"])
-        chunks = [tuple(stored["trials"][a:a + stored["part_size"]]) for a in range(0, len(stored["trials"]), stored["part_size"])]
-        parts = [dict(np.load(out / f"part-{c[0]:04d}.npz")) for c in chunks if (out / f"part-{c[0]:04d}.npz").exists()]
+        parts = _parts(out, _chunks(stored["trials"], stored["part_size"]))
         data.append((out.name, stored["hparams"], summarise(parts, config)))
     n = min(len(d[2]["trials_measured"]) for d in data)
     finals = [np.array(d[2]["final_average_reward"]["per_trial"][:n]) for d in data]
@@ -266,14 +277,14 @@ def main(argv=None) -> int:
     except (ValueError, OSError, KeyError, TypeError) as error:
         print(f"crawler_falls: error: {error}", file=sys.stderr)
         return 2
-    chunks = [tuple(chosen[a:a + args.part_size]) for a in range(0, len(chosen), args.part_size)]
-    todo = [] if args.summary_only else [c for c in chunks if not (args.out / f"part-{c[0]:04d}.npz").exists()]
-    if not any((args.out / f"part-{c[0]:04d}.npz").exists() for c in chunks) and not todo:
+    chunks = _chunks(chosen, args.part_size)
+    todo = [] if args.summary_only else [c for c in chunks if not _part_path(args.out, c).exists()]
+    if not any(_part_path(args.out, c).exists() for c in chunks) and not todo:
         print(f"crawler_falls: error: {args.out} holds no part yet", file=sys.stderr)
         return 2
     with ProcessPoolExecutor(args.jobs, mp_context=get_context("forkserver")) as pool:
         for line in pool.map(_run_and_save, [config] * len(todo), todo,
-                             [args.out / f"part-{c[0]:04d}.npz" for c in todo]):
+                             [_part_path(args.out, c) for c in todo]):
             print(line, flush=True)
             report = _write_summary(args.out, chunks, config, hparams)  # after each part: what the parts so far hold
     report = _write_summary(args.out, chunks, config, hparams)
