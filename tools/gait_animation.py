@@ -38,7 +38,7 @@ import numpy as np
 
 import tasks
 from npgpe.integrations import gymnasium as envs
-from npgpe.training import Run, load_run
+from npgpe.training import Run, load_run, write_json
 
 
 @dataclass
@@ -238,6 +238,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--size", type=_size, default=(320, 240), metavar="WxH")
     parser.add_argument("--seed", type=int, default=0, help="reset(seed=...) of the environment")
     parser.add_argument("--out", type=Path, required=True, help=".gif, or .webp for an animated WebP")
+    parser.add_argument("--out-json", type=Path, default=None,
+                        help="also write the caption's numbers (run, trial, greedy score and speed, speed shown)")
     args = parser.parse_args(argv)
     try:
         if args.steps < 1:
@@ -248,7 +250,8 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"--out must end in .gif or .webp, got {args.out.name}")
         if args.stride is not None and args.stride < 1:
             raise ValueError(f"--stride must be positive, got {args.stride}")
-        choice = choose([load_run(path) for path in args.runs], args.trial)
+        runs = [load_run(path) for path in args.runs]
+        choice = choose(runs, args.trial)
         spec = tasks.get(choice.run.config.task)
         rollout = render_gait(choice, args.steps, *args.size, seed=args.seed, stride=args.stride)
         stride = args.stride or default_stride(rollout.period)
@@ -270,6 +273,19 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{args.out}: {choice.run.path} trial {choice.trial} ({config.learner}, seed {config.seed}, {config.steps} "
           f"steps x {config.trials} trials): {greedy}; shown {taken} steps{ended} in {len(rollout.frames)} frames "
           f"at {fps:g} fps, {shown_speed:.3f} m/s; {args.out.stat().st_size / 1024:.0f} KiB")
+    if args.out_json is not None:
+        try:
+            write_json(args.out_json, {"animation": str(args.out), "run": config.to_json(), "trial": choice.trial,
+                                       "greedy_reward": float(choice.greedy_reward), "reward_unit": spec.reward_unit,
+                                       "greedy_speed_m_per_s": choice.greedy_speed, "steps_shown": taken,
+                                       "episode_ended": bool(rollout.ended), "shown_speed_m_per_s": float(shown_speed),
+                                       "seed": args.seed, "fps": fps,
+                                       "runs_given": [{"run": r.config.to_json(), "greedy_reward_per_trial":
+                                                       [float(g) for g in r.result["greedy_average_reward_per_trial"]]}
+                                                      for r in runs]})
+        except OSError as error:
+            print(f"error: cannot write {args.out_json}: {error.strerror or error}", file=sys.stderr)
+            return 2
     return 0
 
 
