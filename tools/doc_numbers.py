@@ -25,6 +25,7 @@ and every ± of its prose (code and link targets left out) must lie inside a quo
 so a number quoted from a run cannot be added without its file.
 
     python tools/doc_numbers.py            # exit 1, one line per problem, if any
+    python tools/doc_numbers.py --suggest DOC LINE FILE.json   # paths of FILE that match LINE's numbers
 """
 
 from __future__ import annotations
@@ -194,11 +195,40 @@ def check(root: Path = ROOT, registry: Path | None = None) -> list[Problem]:
     return problems
 
 
+def leaves(node, prefix: str = ""):
+    """(path, number) of every number in a parsed JSON document."""
+    if isinstance(node, dict):
+        for key, value in node.items():
+            yield from leaves(value, f"{prefix}{key}/")
+    elif isinstance(node, list):
+        for i, value in enumerate(node):
+            yield from leaves(value, f"{prefix}{i}/")
+    elif isinstance(node, (int, float)) and not isinstance(node, bool):
+        yield prefix[:-1], float(node)
+
+
+def suggest(doc: Path, line: int, source: Path) -> list[tuple[str, list[str]]]:
+    """Each number on ``line`` of ``doc``, with the paths of ``source`` whose value it quotes: an aid to
+    registering a quote (the right path is the reader's choice; a number can match by chance)."""
+    text = doc.read_text().splitlines()[line - 1]
+    numbers = re.findall(r"(?<![\w.])(?:" + NUMBER + r")(?![\w.])", text)
+    found = list(leaves(json.loads(source.read_text())))
+    out = []
+    for number in numbers:
+        target, half = parse_number(number)
+        out.append((number, [p for p, v in found if abs(v - target) <= half * (1 + 1e-9)]))
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    if len(argv) == 4 and argv[0] == "--suggest" and argv[2].isdigit():
+        for number, paths in suggest(Path(argv[1]), int(argv[2]), Path(argv[3])):
+            print(f"{number}: {', '.join(paths[:6]) or '-'}{' ...' if len(paths) > 6 else ''}")
+        return 0
     if argv:
         print(__doc__.strip().splitlines()[0], file=sys.stderr)
-        print("usage: python tools/doc_numbers.py   (no arguments)", file=sys.stderr)
+        print("usage: python tools/doc_numbers.py [--suggest DOC LINE FILE.json]", file=sys.stderr)
         return 2
     sys.path.insert(0, str(ROOT))
     problems = check()
