@@ -69,15 +69,18 @@ class GymTrials:
 
     Trial k is ``gym.make(env_id, **env_kwargs)`` reset with ``seed_k`` (drawn once from ``rngs[k]``),
     then reset without a seed after each episode (its own generator goes on), bit for bit what one
-    environment stepped by hand gives (tested). Actions are clipped to the action space. After
+    environment stepped by hand gives (tested). Actions are clipped to the action space, or with
+    ``clip_actions=False`` passed as they are (the ARS code's way: MuJoCo clamps ``ctrl`` to the
+    actuators' ranges and the environment's control cost sees the unclipped action). After
     ``step``, ``ended`` (K,) marks the trials whose episode ended at that step (``terminated`` the
     ones that fell); their next observation is the new episode's first.
     """
 
     episodic = True
 
-    def __init__(self, rngs: list[np.random.Generator], env_id: str, env_kwargs: dict[str, Any] | None = None):
-        self.env_id, self.env_kwargs = env_id, dict(env_kwargs or {})
+    def __init__(self, rngs: list[np.random.Generator], env_id: str, env_kwargs: dict[str, Any] | None = None,
+                 clip_actions: bool = True):
+        self.env_id, self.env_kwargs, self.clip_actions = env_id, dict(env_kwargs or {}), clip_actions
         self.envs = [_make(env_id, self.env_kwargs) for _ in rngs]
         check_spaces(env_id, self.envs[0])
         raw = [_raw(env) for env in self.envs]
@@ -112,12 +115,13 @@ class GymTrials:
         return self._observation
 
     def step(self, u: np.ndarray) -> np.ndarray:
-        """Each trial's environment stepped with its row of u (K, m), clipped to the action space;
-        r_t (K,), the environment's own reward."""
+        """Each trial's environment stepped with its row of u (K, m), clipped to the action space
+        unless ``clip_actions`` is false; r_t (K,), the environment's own reward."""
         u = np.asarray(u, dtype=np.float64)
         if u.shape != self.commands.shape or not np.all(np.isfinite(u)):
             raise ValueError(f"actions must be finite with shape {self.commands.shape}, got {u.shape}")
-        u = np.clip(u, self._low, self._high)
+        if self.clip_actions:
+            u = np.clip(u, self._low, self._high)
         K = len(self._step_fns)
         reward = np.empty(K)
         observation = self._observation.copy()
@@ -232,10 +236,10 @@ def from_gymnasium(env_id: str, description: str = "", learner_defaults=None, **
     finally:
         env.close()
 
-    def trials(rngs, normalise=True):
-        return GymTrials(rngs, env_id, env_kwargs)
+    def trials(rngs, normalise=True, clip_actions=True):
+        return GymTrials(rngs, env_id, env_kwargs, clip_actions=clip_actions)
 
-    def environment(random=None, normalise=True, **_):
+    def environment(random=None, normalise=True, clip_actions=True, **_):
         return _make(env_id, env_kwargs)
 
     return tasks.TaskSpec(
@@ -243,7 +247,10 @@ def from_gymnasium(env_id: str, description: str = "", learner_defaults=None, **
         controller=("linear", {"n_state": n_obs, "n_controls": n_act}),
         learner_defaults=dict(learner_defaults or {}),
         options={"normalise": tasks.Option(True, _boolean("normalise"),
-                                           "normalise the state by its running mean and std (ARS V2)")},
+                                           "normalise the state by its running mean and std (ARS V2)"),
+                 "clip_actions": tasks.Option(True, _boolean("clip_actions"),
+                                              "clip u to the action space (false: as the ARS code, MuJoCo "
+                                              "clamps ctrl and the control cost sees u)")},
         greedy_steps=10 * (limit or 1000), reward_unit="return per episode",
         description=description or f"gymnasium {env_id}" + (f" ({env_kwargs})" if env_kwargs else ""),
         gym_id=env_id, episodic=True, gymnasium_id=env_id, max_episode_steps=limit)

@@ -35,13 +35,14 @@ def test_suite_tasks_are_gymnasium_v5_with_their_sizes(name):
 
 
 @pytest.mark.parametrize("name", SUITE)
-def test_batched_trials_equal_gymnasium_environments_stepped_one_by_one(name):
+def test_batched_trials_equal_gymnasium_environments_stepped_one_by_one(name, clip=True):
     """K = 3 trials against 3 ``gym.make`` environments (their full wrapper chain) reset with the same
-    seeds, stepped with the same clipped random actions, reset by hand at each termination or
-    truncation: observations, rewards and episode ends equal bit for bit, over several episodes."""
+    seeds, stepped with the same random actions (clipped to the action space unless ``clip`` is
+    false), reset by hand at each termination or truncation: observations, rewards and episode ends
+    equal bit for bit, over several episodes."""
     env_id, limit, steps = tasks.gym.SUITE[name], 40, 130
     rngs = [np.random.default_rng(100 + k) for k in range(3)]
-    batch = tasks.gym.GymTrials(rngs, env_id, {"max_episode_steps": limit})
+    batch = tasks.gym.GymTrials(rngs, env_id, {"max_episode_steps": limit}, clip_actions=clip)
     singles = [gym.make(env_id, max_episode_steps=limit) for _ in range(3)]
     seeds = [int(np.random.default_rng(100 + k).integers(2**31)) for k in range(3)]  # as the trials draw them
     observations = [env.reset(seed=seed)[0] for env, seed in zip(singles, seeds)]
@@ -53,12 +54,27 @@ def test_batched_trials_equal_gymnasium_environments_stepped_one_by_one(name):
         u = actions.normal(0.0, 1.5, size=(3, len(low)))
         r = batch.step(u)
         for k, env in enumerate(singles):
-            o, reward, terminated, truncated, _ = env.step(np.clip(u[k], low, high))
+            o, reward, terminated, truncated, _ = env.step(np.clip(u[k], low, high) if clip else u[k])
             assert r[k] == reward and batch.ended[k] == (terminated or truncated)
             assert batch.terminated[k] == terminated
             observations[k] = env.reset()[0] if terminated or truncated else o
             ends += terminated or truncated
     assert ends >= 9  # every trial went through at least three episodes
+
+
+@pytest.mark.parametrize("name", ["swimmer", "hopper"])
+def test_unclipped_actions_reach_the_environment_as_they_are(name):
+    """``clip_actions=False``: the batched trials equal environments stepped with the raw actions
+    (σ = 1.5 puts about half of them outside [−1, 1]), and their rewards differ from the clipped
+    run's, since the environment's control cost sees the unclipped action."""
+    test_batched_trials_equal_gymnasium_environments_stepped_one_by_one(name, clip=False)
+    u = np.full((1, 2 if name == "swimmer" else 3), 3.0)
+    clipped, raw = (tasks.gym.GymTrials([np.random.default_rng(0)], tasks.gym.SUITE[name], clip_actions=c)
+                    for c in (True, False))
+    r_clipped, r_raw = clipped.step(u), raw.step(u)
+    weight = clipped.envs[0].unwrapped._ctrl_cost_weight  # gymnasium's control cost: weight × Σ a²
+    assert np.isclose(r_clipped[0] - r_raw[0], weight * (np.sum(u**2) - u.shape[1]), rtol=1e-9, atol=1e-12)
+    assert np.array_equal(clipped.observe(), raw.observe())  # MuJoCo clamps ctrl: the same motion
 
 
 def test_batched_trials_restore_a_state_bit_for_bit():
