@@ -43,8 +43,14 @@ from npgpe.training.config import current_keys
 #: leaderboard's tuning seed is :data:`TUNING_SEED` and its table comes from :data:`HELD_OUT_SEED`.
 TUNING_SEED = 1000
 HELD_OUT_SEED = 3000
-#: Steps of the greedy evaluation, from the task's initial state (issue: "500 steps from rest").
+#: Steps of the greedy evaluation of a continuing task, from its initial state (issue: "500 steps
+#: from rest"); an episodic task (the suite, ``gym:``) keeps its own, 10 evaluation episodes.
 GREEDY_STEPS = 500
+
+
+def greedy_steps(task: str) -> int:
+    """The greedy evaluation's steps for ``task``: :data:`GREEDY_STEPS`, or −1 (the task's own) if episodic."""
+    return -1 if task_registry.get(task).episodic else GREEDY_STEPS
 #: Registered learners that are variants built for one study (docs/VARIANTS.md), not a method a user
 #: would pick instead of NPG(w): left out of ``--methods all`` (name them to include them).
 STUDY_VARIANTS = ("npg-w-bounded",)
@@ -120,7 +126,7 @@ def cells(task_names: list[str], methods: list[str], budgets: list[int], runs: i
     if isinstance(runs, bool) or not isinstance(runs, int) or runs < 1:
         raise ValueError(f"--seeds must be a positive integer (runs per method and task), got {runs!r}")
     return [sweep.make_config(task=task, learner=method, steps=budget, trials=runs, seed=HELD_OUT_SEED,
-                        hparams=hparams.get(task, {}).get(method, {}), greedy_steps=GREEDY_STEPS)
+                        hparams=hparams.get(task, {}).get(method, {}), greedy_steps=greedy_steps(task))
             for task in task_names for budget in budgets for method in methods]
 
 
@@ -185,7 +191,7 @@ def tune_cells(task_names: list[str], methods: list[str], budget: int, trials: i
     if isinstance(trials, bool) or not isinstance(trials, int) or trials < 1:
         raise ValueError(f"--seeds must be a positive integer (tuning trials per grid point), got {trials!r}")
     return [sweep.make_config(task=task, learner=method, steps=budget, trials=trials, seed=TUNING_SEED,
-                              hparams=point, greedy_steps=GREEDY_STEPS)
+                              hparams=point, greedy_steps=greedy_steps(task))
             for task in task_names for method in methods for point in tuning_grid(method, task)]
 
 

@@ -302,3 +302,14 @@ def test_report_of_a_damaged_bench_is_one_line_and_status_2(bench_dir, tmp_path,
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and ("final_average_reward_per_trial" in err[0] or "results.csv line 2" in err[0]), err
     assert not (tmp_path / "x.md").exists()
+
+
+def test_an_episodic_task_is_scored_by_its_own_evaluation_episodes_a_continuing_one_by_500_steps():
+    """The bench's greedy score: 500 steps from rest on the crawlers and the LQR (the leaderboard's
+    protocol), 10 whole evaluation episodes on a suite task (its ``greedy_steps``), never 500 steps
+    of a 1000-step episode (which scored nothing: no evaluation episode ended)."""
+    configs = {c.task: c for c in bench.cells(["swimmer", "lqr"], ["ars"], [1000], 1, {})}
+    assert configs["lqr"].greedy_steps == bench.GREEDY_STEPS == 500
+    assert configs["swimmer"].greedy_steps == 10 * 1000
+    tuning = {c.task: c for c in bench.tune_cells(["swimmer", "crawler"], ["ars"], 1000, 1)}
+    assert tuning["swimmer"].greedy_steps == 10 * 1000 and tuning["crawler"].greedy_steps == 500
