@@ -2,13 +2,14 @@
 
 Geometry mapping (``geom_shapes``): box -> Boxes3D; capsule -> Capsules3D (shifted by −half_length,
 rerun's capsule runs from the origin along +z); cylinder -> Cylinders3D; sphere/ellipsoid -> Ellipsoids3D;
-plane -> a thin Boxes3D whose top face is the plane, with a grid of lines on it (``floor_grid``); mesh ->
-Mesh3D. Height fields and SDF geoms are skipped.
+plane -> thin Boxes3D tiles (``plane_tiles``) whose top faces are the plane, with a grid of lines on it
+(``floor_grid``); mesh -> Mesh3D. Height fields and SDF geoms are skipped.
 """
 
 from __future__ import annotations
 
 import colorsys
+import math
 from typing import Any
 
 import numpy as np
@@ -20,7 +21,15 @@ APPLICATION_ID = "npgpe"
 # README's 30 000-step crawler run ends 100 m from the origin (0.2 s per step); at the
 # empirical optimum of 0.39 m/s a crawler needs 128 000 steps to leave a 10 km half extent.
 PLANE_HALF_EXTENT = 10_000.0
-PLANE_THICKNESS = 0.01  # thickness (m) of the box that stands for a plane
+PLANE_THICKNESS = 0.01  # thickness (m) of the boxes that stand for a plane
+# Widest tile (m) of a drawn plane. The web viewer (WebGL: wgpu's GL backend, here Chromium's
+# SwiftShader) misplaces the depth of a wide box seen from a frame that moves and turns (the 3D view
+# rides on the crawler's pitching torso): the box's top face hides what stands on it up to a height
+# growing with the box's width. Measured there, eye 0.9 m from a body 4.7 m out and pitched by
+# 0.08 rad (the crawler's last pose in a 2000-step run): a 20 km box hid more than 8 cm, a 4 km box
+# 4 cm, a 1 km box 1 cm; 400 m boxes hid nothing of a 1 cm ruler (nor of a 5 cm one with the eye 5 times
+# as far). The native viewer (Vulkan) draws all of them right. 10 km half extents -> 50 x 50 tiles.
+PLANE_TILE = 400.0
 # The grid drawn on a plane, so that a replay shows the robot moving over it: lines every
 # GRID_SPACING m out to GRID_HALF_EXTENT m from the origin (the README's crawler run ends 100 m out).
 GRID_SPACING = 1.0
@@ -55,19 +64,32 @@ def geom_name(model: Any, geom_id: int) -> str:
     return clean_name(name) if name else f"geom_{geom_id}"
 
 
+def plane_half_extents(size: np.ndarray) -> tuple[float, float]:
+    """Half extents (m) of a plane geom of MuJoCo ``size``: its own, or PLANE_HALF_EXTENT where it is
+    infinite (MuJoCo's size 0)."""
+    return tuple(float(h) if h > 0 else PLANE_HALF_EXTENT for h in size[:2])
+
+
+def plane_tiles(hx: float, hy: float) -> tuple[np.ndarray, np.ndarray]:
+    """Centres and half sizes, each (n, 3), of the thin boxes that draw a plane of half extents
+    ``hx``, ``hy``: a grid of equal tiles at most PLANE_TILE wide (why: PLANE_TILE), top faces at z = 0."""
+    t = PLANE_THICKNESS / 2
+    nx, ny = (max(1, math.ceil(2 * h / PLANE_TILE)) for h in (hx, hy))
+    x = (np.arange(nx) + 0.5) * (2 * hx / nx) - hx
+    y = (np.arange(ny) + 0.5) * (2 * hy / ny) - hy
+    gx, gy = np.meshgrid(x, y, indexing="ij")
+    centers = np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, -t)], axis=1)
+    return centers, np.tile([hx / nx, hy / ny, t], (gx.size, 1))
+
+
 def _drawn_as(model: Any, g: int, kind: str, size: np.ndarray) -> tuple[str | None, dict[str, Any]]:
     """The rerun archetype that draws geom ``g`` of ``kind`` and ``size`` (``None`` if it is not drawn) and its
     keyword values (see the module's docstring)."""
     if kind == "box":
         return "Boxes3D", {"half_sizes": size.copy()}
     if kind == "plane":
-        hx = size[0] if size[0] > 0 else PLANE_HALF_EXTENT
-        hy = size[1] if size[1] > 0 else PLANE_HALF_EXTENT
-        t = PLANE_THICKNESS / 2
-        return "Boxes3D", {
-            "half_sizes": np.array([hx, hy, t]),
-            "centers": np.array([0.0, 0.0, -t]),
-        }
+        centers, half_sizes = plane_tiles(*plane_half_extents(size))
+        return "Boxes3D", {"half_sizes": half_sizes, "centers": centers}
     if kind == "capsule":
         return "Capsules3D", {
             "radii": float(size[0]),
@@ -103,7 +125,8 @@ def geom_shapes(model: Any) -> list[dict]:
     numbers), ``body`` (body name, ``"world"`` for body 0), ``body_id``, ``pos``
     (3,) and ``quat`` (4, wxyz) - the geom pose in its body frame -, ``rgba`` (4,),
     ``archetype`` (name of the rerun archetype used, or ``None`` if not drawn) and
-    ``params``: the keyword values given to that archetype (e.g. ``half_sizes``).
+    ``params``: the keyword values given to that archetype (e.g. ``half_sizes``; a plane's
+    ``half_sizes`` and ``centers`` are (n, 3), one row per tile).
     """
     shapes: list[dict] = []
     for g in range(model.ngeom):
@@ -134,7 +157,7 @@ def geom_shapes(model: Any) -> list[dict]:
 def floor_grid(shape: dict) -> Any:
     """Grid lines on a plane geom's top face (LineStrips3D, in the geom's frame), a shade darker than the
     plane: every GRID_SPACING m within GRID_HALF_EXTENT m, or the plane's own extent if smaller."""
-    hx, hy = (min(float(h), GRID_HALF_EXTENT) for h in shape["params"]["half_sizes"][:2])
+    hx, hy = (min(h, GRID_HALF_EXTENT) for h in plane_half_extents(shape["size"]))
     xs = np.arange(-np.floor(hx / GRID_SPACING), np.floor(hx / GRID_SPACING) + 1) * GRID_SPACING
     ys = np.arange(-np.floor(hy / GRID_SPACING), np.floor(hy / GRID_SPACING) + 1) * GRID_SPACING
     z = 1e-3  # just above the face, so that the lines are not hidden in it
@@ -150,8 +173,8 @@ def shape_archetype(shape: dict) -> Any:
     arch = shape["archetype"]
     if arch == "Boxes3D":
         return rr.Boxes3D(
-            half_sizes=[p["half_sizes"]],
-            centers=[p.get("centers", np.zeros(3))],
+            half_sizes=np.atleast_2d(p["half_sizes"]),
+            centers=np.atleast_2d(p.get("centers", np.zeros(3))),
             colors=[color],
             fill_mode=solid,
         )

@@ -28,6 +28,7 @@ from npgpe.recording import (
     series_colors,
     viewer_command,
 )
+from npgpe.recording.geometry import PLANE_TILE
 
 REPO = Path(__file__).resolve().parents[2]
 CRAWLER_XML = REPO / "crawler_mjcf" / "crawler.xml"
@@ -320,6 +321,18 @@ def test_blueprint_without_model_has_no_3d_view(tmp_path):
     assert all(sum(c["_chunks"]) == 7 for c in temporal.values())
 
 
+def check_plane_tiles(centers: np.ndarray, half_sizes: np.ndarray, half_extents: list[float]) -> None:
+    """Thin tiles, none wider than PLANE_TILE, top faces at z = 0, that cover the plane's half extents
+    once: their areas add up to the plane's and their outer edges are its edges."""
+    assert np.all(2 * half_sizes[:, :2] <= PLANE_TILE * (1 + 1e-6)) and np.all(half_sizes[:, 2] < 0.05)
+    np.testing.assert_allclose(centers[:, 2], -half_sizes[:, 2], rtol=1e-6)
+    for axis, h in enumerate(half_extents):
+        assert math.isclose((centers[:, axis] - half_sizes[:, axis]).min(), -h, rel_tol=1e-6)
+        assert math.isclose((centers[:, axis] + half_sizes[:, axis]).max(), h, rel_tol=1e-6)
+    assert math.isclose(np.prod(2 * half_sizes[:, :2], axis=1).sum(), 4 * half_extents[0] * half_extents[1], rel_tol=1e-5)
+    assert len(np.unique(centers[:, :2].round(3), axis=0)) == len(centers)  # no two tiles in one place
+
+
 def check_shapes(path: Path, model, trials) -> None:
     static, _ = read_rrd(path)
     shapes = geom_shapes(model)
@@ -343,10 +356,8 @@ def check_shapes(path: Path, model, trials) -> None:
             if s["type"] == "box":
                 np.testing.assert_allclose(cols["Boxes3D:half_sizes"][0][0], size, rtol=1e-6)
             elif s["type"] == "plane":
-                hs = cols["Boxes3D:half_sizes"][0][0]
-                np.testing.assert_allclose(hs[:2], [size[0] or PLANE_HALF_EXTENT, size[1] or PLANE_HALF_EXTENT], rtol=1e-6)
-                assert hs[2] < 0.05  # thin
-                assert math.isclose(cols["Boxes3D:centers"][0][0][2], -hs[2], rel_tol=1e-6)
+                check_plane_tiles(np.array(cols["Boxes3D:centers"][0]), np.array(cols["Boxes3D:half_sizes"][0]),
+                                  [size[0] or PLANE_HALF_EXTENT, size[1] or PLANE_HALF_EXTENT])
             elif s["type"] == "capsule":
                 assert math.isclose(cols["Capsules3D:radii"][0][0], size[0], rel_tol=1e-6)
                 assert math.isclose(cols["Capsules3D:lengths"][0][0], 2 * size[1], rel_tol=1e-6)
