@@ -50,6 +50,7 @@ import numpy as np
 import tasks
 from npgpe.experiments import bench
 from npgpe.integrations import gymnasium as envs
+from npgpe.integrations.llvm import keep_triton_out
 from npgpe.training import final_tail_start, trial_generators
 from npgpe.training import writer_lock
 from npgpe.training.rundir import RESULT, write_curves, write_json
@@ -80,6 +81,7 @@ def greedy_reward_per_step(model, task: str, seed: int, steps: int | None = None
 def train_cell(task: str, algorithm: str, seed: int, steps: int, hparams: dict, torch_threads: int = 1,
                record: Path | None = None) -> dict:
     """One SB3 run: train ``steps`` agent steps (recorded to ``record`` when given), then the greedy score."""
+    keep_triton_out()  # Mesa's LLVM and triton's in one process segfault (npgpe/integrations/llvm.py)
     import stable_baselines3
     import torch
 

@@ -26,11 +26,16 @@ from __future__ import annotations
 import os
 
 import numpy as np
-from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.vec_env import DummyVecEnv
 
-import tasks
-from npgpe.recording import Recorder
+from npgpe.integrations.llvm import keep_triton_out
+
+keep_triton_out()  # before torch's first optimizer step imports triton (npgpe/integrations/llvm.py)
+
+from stable_baselines3.common.callbacks import BaseCallback  # noqa: E402
+from stable_baselines3.common.vec_env import DummyVecEnv  # noqa: E402
+
+import tasks  # noqa: E402
+from npgpe.recording import Recorder  # noqa: E402
 
 #: Learning-curve windows per run, as ``npgpe train``'s default window (steps / 100).
 WINDOWS_PER_RUN = 100
