@@ -67,11 +67,13 @@ class Problem:
 
 
 def parse_number(text: str) -> tuple[float, float]:
-    """The value of a quoted number and half a unit of its last digit."""
+    """The value of a quoted number and half a unit of its last significant digit."""
     plain = text.replace("−", "-").replace(" ", "").replace(" ", "")
     mantissa, _, exponent = plain.lower().partition("e")
-    decimals = len(mantissa.partition(".")[2])
-    return float(plain), 0.5 * 10.0 ** (int(exponent or 0) - decimals)
+    whole, point, fraction = mantissa.partition(".")
+    # an integer's trailing zeros are not significant ("5 540" is to the nearest 10, "3388" to 1)
+    digits = -len(fraction) if point else len(whole) - len(whole.rstrip("0")) if whole.strip("-0") else 0
+    return float(plain), 0.5 * 10.0 ** (int(exponent or 0) + digits)
 
 
 def shown(text: str) -> str:

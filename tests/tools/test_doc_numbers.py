@@ -94,8 +94,9 @@ def test_values_and_their_functions_against_an_independent_computation():
         doc_numbers.resolve({"a": "text"}, "a")
 
 
-@pytest.mark.parametrize("text, value, half", [("0.052", 0.052, 5e-4), ("−0.590", -0.59, 5e-4), ("12 600", 12600, 0.5),
-                                               ("3388", 3388, 0.5), ("1.21e+03", 1210, 5), ("2.5e-3", 0.0025, 5e-5)])
+@pytest.mark.parametrize("text, value, half", [("0.052", 0.052, 5e-4), ("−0.590", -0.59, 5e-4), ("12 600", 12600, 50),
+                                               ("3388", 3388, 0.5), ("5 540", 5540, 5), ("0", 0, 0.5), ("−40", -40, 5),
+                                               ("1.21e+03", 1210, 5), ("2.5e-3", 0.0025, 5e-5), ("20.0", 20, 0.05)])
 def test_parse_number(text, value, half):
     parsed, half_unit = doc_numbers.parse_number(text)
     assert math.isclose(parsed, value) and math.isclose(half_unit, half)
