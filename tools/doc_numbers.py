@@ -44,9 +44,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 REGISTRY = ROOT / "docs" / "results" / "quoted.toml"
 
-#: A quoted number: optional sign (ASCII or U+2212), digits with optional space-separated
-#: thousands, optional decimals, optional exponent.
-NUMBER = r"[−-]?\d{1,3}(?:[  ]\d{3})*(?:\.\d+)?(?:e[−+-]?\d+)?|[−-]?\d+(?:\.\d+)?(?:e[−+-]?\d+)?"
+#: A quoted number: optional sign (ASCII or U+2212), digits with optional thousands separated by a
+#: space, a thin space or a comma, optional decimals, optional exponent.
+NUMBER = r"[−-]?\d{1,3}(?:[  ,]\d{3})+(?:\.\d+)?(?:e[−+-]?\d+)?|[−-]?\d+(?:\.\d+)?(?:e[−+-]?\d+)?"
 PLACEHOLDER = re.compile(r"\{(" + NUMBER + r")\}")
 #: What the coverage check counts as a number quoted from a run: a decimal number, or a ±.
 PROSE_NUMBER = re.compile(r"(?<![\w.])[−-]?\d+\.\d+|±")
@@ -68,7 +68,7 @@ class Problem:
 
 def parse_number(text: str) -> tuple[float, float]:
     """The value of a quoted number and half a unit of its last significant digit."""
-    plain = text.replace("−", "-").replace(" ", "").replace(" ", "")
+    plain = text.replace("−", "-").replace(" ", "").replace(" ", "").replace(",", "")
     mantissa, _, exponent = plain.lower().partition("e")
     whole, point, fraction = mantissa.partition(".")
     # an integer's trailing zeros are not significant ("5 540" is to the nearest 10, "3388" to 1)
