@@ -1,0 +1,40 @@
+"""tools/suite_table.py: a suite run's row holds its result.json's numbers, and bad input is one line."""
+
+from __future__ import annotations
+
+import json
+import statistics
+import subprocess
+import sys
+from pathlib import Path
+
+import npgpe
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _tool(*args) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(ROOT / "tools" / "suite_table.py"), *map(str, args)], cwd=ROOT,
+                          capture_output=True, text=True, timeout=300)
+
+
+def test_a_row_holds_the_runs_greedy_and_training_returns(tmp_path):
+    run = tmp_path / "swimmer-ars"
+    npgpe.train({"task": "swimmer", "learner": "ars", "steps": 3000, "trials": 2, "seed": 5}, out=run)
+    done = _tool(run, tmp_path / "unfinished", "--out-json", tmp_path / "t.json")
+    assert done.returncode == 0, done.stderr
+    table = json.loads((tmp_path / "t.json").read_text())
+    result = json.loads((run / "result.json").read_text())
+    (row,) = table["rows"]
+    assert row["greedy_return_per_trial"] == result["greedy_average_reward_per_trial"]
+    g = result["greedy_average_reward_per_trial"]
+    assert abs(row["greedy_return"]["mean"] - statistics.fmean(g)) < 1e-12
+    assert abs(row["greedy_return"]["se"] - statistics.stdev(g) / 2 ** 0.5) < 1e-12
+    assert table["unfinished"] == [str(tmp_path / "unfinished")]
+    assert f"| ars | 2 × 3,000 | {statistics.fmean(g):.1f} ± " in done.stdout
+
+
+def test_no_finished_run_is_one_line_and_exit_2(tmp_path):
+    done = _tool(tmp_path / "nothing", "--out-json", tmp_path / "t.json")
+    assert done.returncode == 2 and done.stderr.count("\n") == 1 and "no result.json" in done.stderr
+    assert not (tmp_path / "t.json").exists()

@@ -1,0 +1,76 @@
+"""What every learner does on a suite task: finished run directories in one table.
+
+For each run (one learner, its trials): the greedy return of each trial (10 evaluation episodes on
+seeds training never used, result.json), the mean ± s.e. over the trials, the final training return
+(the episodes that ended in the last 10 % of the steps), the wall time and the trial-steps per second;
+rows of a task sorted by the mean greedy return. Writes the JSON and prints a markdown table per task.
+
+    python tools/suite_table.py runs/suite-1m/swimmer-* --out-json docs/results/suite_1m_swimmer.json
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from npgpe.cli.common import Parser, UsageError
+from npgpe.experiments.stats import mean_se
+from npgpe.training import load_run, write_json
+
+
+def row(path: Path) -> dict:
+    run = load_run(path)
+    c, result = run.config, run.result
+    return {"run": str(path), "task": c.task, "learner": c.learner, "trials": c.trials, "steps": c.steps,
+            "seed": c.seed, "config": c.to_json(), "hparams": result["hparams"],
+            "greedy_return_per_trial": result["greedy_average_reward_per_trial"],
+            "greedy_return": mean_se(result["greedy_average_reward_per_trial"]),
+            "final_training_return_per_trial": result["final_average_reward_per_trial"],
+            "final_training_return": mean_se(result["final_average_reward_per_trial"]),
+            "diverged": bool(result.get("diverged", False)), "wall_seconds": result["wall_seconds"],
+            "trial_steps_per_second": result["trial_steps_per_second"]}
+
+
+def markdown(rows: list[dict]) -> str:
+    lines = []
+    for task in sorted({r["task"] for r in rows}):
+        mine = sorted((r for r in rows if r["task"] == task), key=lambda r: -np.nan_to_num(r["greedy_return"]["mean"],
+                                                                                           nan=-np.inf))
+        lines += [f"{task}:", "", "| learner | trials × steps | greedy return, mean ± s.e. | per trial | "
+                  "final training return | wall, trial-steps/s |", "|---|---|---|---|---|---|"]
+        for r in mine:
+            g, f = r["greedy_return"], r["final_training_return"]
+            lines.append(f"| {r['learner']} | {r['trials']} × {r['steps']:,} | {g['mean']:.1f} ± {g['se']:.1f} | "
+                         + ", ".join(f"{x:.0f}" for x in r["greedy_return_per_trial"])
+                         + f" | {f['mean']:.1f} ± {f['se']:.1f} | {r['wall_seconds']:.0f} s, "
+                         f"{r['trial_steps_per_second']:,.0f} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = Parser(description=__doc__.splitlines()[0])
+    parser.add_argument("runs", nargs="+", type=Path, metavar="RUN_DIR")
+    parser.add_argument("--out-json", type=Path, required=True)
+    try:
+        args = parser.parse_args(argv)
+        finished = [p for p in args.runs if (p / "result.json").is_file()]
+        if not finished:
+            raise ValueError("none of the run directories given has finished (no result.json)")
+        rows = [row(p) for p in finished]
+        write_json(args.out_json, {"description": __doc__.splitlines()[0], "rows": rows,
+                                   "unfinished": [str(p) for p in args.runs if p not in finished]})
+    except (UsageError, ValueError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    except OSError as error:
+        print(f"error: cannot write {args.out_json}: {error.strerror or error}", file=sys.stderr)
+        return 2
+    print(markdown(rows))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
