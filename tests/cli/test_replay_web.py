@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 
 from npgpe.cli import main
+from test_cli import _free_ports
 
 CHROMIUM = Path("/usr/bin/chromium")  # the system's browser: no `playwright install` download
 LOAD_TIMEOUT = 120.0  # s for the page to draw the whole run (it takes ~50 s)
@@ -38,18 +39,6 @@ pytestmark = [
                               "the test drives /usr/bin/chromium)"),
     pytest.mark.skipif(not CHROMIUM.exists(), reason="no /usr/bin/chromium (Debian: apt-get install chromium)"),
 ]
-
-
-def _free_ports(n: int) -> list[int]:
-    import socket
-
-    probes = [socket.socket() for _ in range(n)]
-    for probe in probes:
-        probe.bind(("127.0.0.1", 0))
-    ports = [probe.getsockname()[1] for probe in probes]
-    for probe in probes:
-        probe.close()
-    return ports
 
 
 def _crawler_colors() -> dict[str, np.ndarray]:
