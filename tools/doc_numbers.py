@@ -107,13 +107,18 @@ def resolve(data, spec: str) -> float:
     return float(node) * (float(m.group("scale")) if m.group("scale") else 1.0)
 
 
-def load_source(root: Path, entry: dict):
+def load_source(root: Path, entry: dict, loaded: dict):
+    """The module or parsed JSON file(s) of ``entry``, each file read once per check (``loaded``)."""
     if "module" in entry:
         return importlib.import_module(entry["module"])
+
+    def read(name: str):
+        if name not in loaded:
+            loaded[name] = json.loads((root / name).read_text())
+        return loaded[name]
+
     files = entry["file"]
-    if isinstance(files, list):
-        return [json.loads((root / f).read_text()) for f in files]
-    return json.loads((root / files).read_text())
+    return [read(f) for f in files] if isinstance(files, list) else read(files)
 
 
 def squeeze(text: str) -> tuple[str, list[int]]:
@@ -125,9 +130,9 @@ def squeeze(text: str) -> tuple[str, list[int]]:
     return "".join(kept), offsets
 
 
-def spans(markdown: str, text: str) -> list[tuple[int, int]]:
-    """Where ``text`` (whitespace squeezed) occurs in ``markdown``, as offsets into ``markdown``."""
-    flat, offsets = squeeze(markdown)
+def spans(squeezed: tuple[str, list[int]], text: str) -> list[tuple[int, int]]:
+    """Where ``text`` (whitespace squeezed) occurs in a doc, given as ``squeeze(doc)``, as offsets into the doc."""
+    flat, offsets = squeezed
     needle, found = squeeze(text)[0].strip(), []
     start = flat.find(needle) if needle else -1
     while start >= 0:
@@ -136,16 +141,16 @@ def spans(markdown: str, text: str) -> list[tuple[int, int]]:
     return found
 
 
-def check_quote(root: Path, entry: dict, docs: dict[str, str]) -> list[Problem]:
+def check_quote(root: Path, entry: dict, squeezed: dict[str, tuple[str, list[int]]], loaded: dict) -> list[Problem]:
     doc, text = entry["doc"], entry["text"]
-    if not spans(docs[doc], shown(text)):
+    if not spans(squeezed[doc], shown(text)):
         return [Problem(doc, text, "text not found in the doc")]
     quoted = PLACEHOLDER.findall(text)
     values = entry.get("values", [])
     if len(quoted) != len(values):
         return [Problem(doc, text, f"{len(quoted)} numbers in braces but {len(values)} values")]
     try:
-        source = load_source(root, entry)
+        source = load_source(root, entry, loaded)
     except (OSError, ValueError, ImportError) as error:
         return [Problem(doc, text, f"cannot read {entry.get('file') or entry.get('module')}: {error}")]
     problems = []
@@ -172,7 +177,8 @@ def prose(markdown: str) -> str:
 
 def uncovered(markdown: str, texts: list[str]) -> list[tuple[int, str]]:
     """(line, number) of each decimal number or ± of the prose outside every registered text."""
-    covered = [span for text in texts for span in spans(markdown, text)]
+    squeezed = squeeze(markdown)
+    covered = [span for text in texts for span in spans(squeezed, text)]
     found = []
     for m in PROSE_NUMBER.finditer(prose(markdown)):
         if not any(a <= m.start() and m.end() <= b for a, b in covered):
@@ -180,15 +186,17 @@ def uncovered(markdown: str, texts: list[str]) -> list[tuple[int, str]]:
     return found
 
 
-def check(root: Path = ROOT, registry: Path | None = None) -> list[Problem]:
-    """Every problem of the registry against the docs under ``root``."""
-    table = tomllib.loads((registry or root / "docs" / "results" / "quoted.toml").read_text())
+def check(root: Path = ROOT, registry: Path | None = None, table: dict | None = None) -> list[Problem]:
+    """Every problem of the registry (``table``, else read from ``registry``) against the docs under ``root``."""
+    if table is None:
+        table = tomllib.loads((registry or root / "docs" / "results" / "quoted.toml").read_text())
     quotes, cited = table.get("quote", []), table.get("cited", [])
     names = {e["doc"] for e in quotes + cited} | set(table.get("complete", []))
     docs = {name: (root / name).read_text() for name in names}
-    problems = [p for entry in quotes for p in check_quote(root, entry, docs)]
+    squeezed, loaded = {name: squeeze(text) for name, text in docs.items()}, {}
+    problems = [p for entry in quotes for p in check_quote(root, entry, squeezed, loaded)]
     for entry in cited:
-        if not spans(docs[entry["doc"]], shown(entry["text"])):
+        if not spans(squeezed[entry["doc"]], shown(entry["text"])):
             problems.append(Problem(entry["doc"], entry["text"], "cited text not found in the doc"))
     for name in table.get("complete", []):
         texts = [shown(e["text"]) for e in quotes + cited if e["doc"] == name]
@@ -233,10 +241,10 @@ def main(argv: list[str] | None = None) -> int:
         print("usage: python tools/doc_numbers.py [--suggest DOC LINE FILE.json]", file=sys.stderr)
         return 2
     sys.path.insert(0, str(ROOT))
-    problems = check()
+    table = tomllib.loads(REGISTRY.read_text())
+    problems = check(table=table)
     for problem in problems:
         print(problem)
-    table = tomllib.loads(REGISTRY.read_text())
     count = sum(len(PLACEHOLDER.findall(e["text"])) for e in table.get("quote", []))
     print(f"{count} quoted numbers in {len(table.get('quote', []))} quotes checked; {len(problems)} problems",
           file=sys.stderr)
