@@ -46,11 +46,6 @@ HELD_OUT_SEED = 3000
 #: Steps of the greedy evaluation of a continuing task, from its initial state (issue: "500 steps
 #: from rest"); an episodic task (the suite, ``gym:``) keeps its own, 10 evaluation episodes.
 GREEDY_STEPS = 500
-
-
-def greedy_steps(task: str) -> int:
-    """The greedy evaluation's steps for ``task``: :data:`GREEDY_STEPS`, or −1 (the task's own) if episodic."""
-    return -1 if task_registry.get(task).episodic else GREEDY_STEPS
 #: Registered learners that are variants built for one study (docs/VARIANTS.md), not a method a user
 #: would pick instead of NPG(w): left out of ``--methods all`` (name them to include them).
 STUDY_VARIANTS = ("npg-w-bounded",)
@@ -117,6 +112,11 @@ def load_hparams(path: str | os.PathLike | None = None) -> dict[str, dict[str, d
                 raise ValueError(f"--hparams {path}: tasks.{task}.{method} must hold an 'hparams' object")
             values[task][method] = dict(entry.get("hparams", {}))
     return values
+
+
+def greedy_steps(task: str) -> int:
+    """The greedy evaluation's steps for ``task``: :data:`GREEDY_STEPS`, or −1 (the task's own) if episodic."""
+    return -1 if task_registry.get(task).episodic else GREEDY_STEPS
 
 
 def cells(task_names: list[str], methods: list[str], budgets: list[int], runs: int,
