@@ -79,3 +79,28 @@ def perceptron_rewards():
             obs = step.observation["joints"]
         return np.asarray(out)
     return rewards
+
+
+_SPIN_SECONDS = 30.0  # CPU seconds after which a process left behind is named
+
+
+def pytest_terminal_summary(terminalreporter):
+    """Processes the suite started and left running, with their CPU time, so that a run that slowed
+    or hung says what was still running (Ray's and the worker pools' servers are expected; a process
+    that has spent minutes of CPU is not)."""
+    try:
+        import psutil
+    except ImportError:
+        return
+    busy = []
+    for child in psutil.Process().children(recursive=True):
+        try:
+            cpu = sum(child.cpu_times()[:2])
+            if cpu > _SPIN_SECONDS:
+                busy.append(f"pid {child.pid}, {cpu:.0f} s CPU: {' '.join(child.cmdline())[:160]}")
+        except psutil.Error:
+            continue
+    if busy:
+        terminalreporter.write_sep("-", f"processes left running with more than {_SPIN_SECONDS:.0f} s of CPU")
+        for line in busy:
+            terminalreporter.write_line(line)

@@ -14,11 +14,15 @@ from npgpe.training import Plan, RunConfig, feasibility
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")  # Ant's XML: settotalmass
 
 
-def test_full_c_npgpe_on_ant_for_ten_million_steps_is_refused_in_one_line(tmp_path):
-    """n = 8 × 105 = 840: C is 840² per trial and eq. (5) O(n²) per step, tens of hours at 10 M steps."""
+def test_full_c_npgpe_on_ant_for_a_billion_steps_is_refused_in_one_line(tmp_path):
+    """n = 8 × 105 = 840: C is 840² per trial and eq. (5) O(n²) per step. Measured 4 ms per step on
+    these cores, so 10 M steps (11 h) sit at the 12 h limit and a faster machine would train them;
+    10⁹ steps are about 1 000 h, refused on any machine within a factor 80 of these. The timeout turns
+    a run that was not refused into a failure, not a hang."""
     out = tmp_path / "run"
     done = subprocess.run([sys.executable, "-W", "ignore", "-m", "npgpe.cli", "train", "--task", "ant", "--learner",
-                           "npg-w", "--steps", "10000000", "--out", str(out)], capture_output=True, text=True)
+                           "npg-w", "--steps", "1000000000", "--out", str(out)], capture_output=True, text=True,
+                          timeout=300)
     assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1, done.stderr
     assert "infeasible" in done.stderr and "n = 840" in done.stderr and " h " in done.stderr
     assert "--allow-infeasible" in done.stderr and not out.exists()
