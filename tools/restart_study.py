@@ -14,7 +14,8 @@ continuing task. Per (T, seed) and trial:
   runs' greedy evaluation), m/s,
 
 and per T, pooled over the seeds, how many trials' greedy controllers crawl (≥ 0.15 m/s, the
-README's threshold).
+README's threshold) and how many trials stand still at the end even while exploring (final below
+0.005 m/step, the standstill of docs/FALLS.md's falls).
 
     python tools/restart_study.py --seeds 1 2 3 --time-limits inf 100 40 20 --jobs 2 --out docs/results/restart_study.json
 
@@ -40,6 +41,7 @@ from npgpe.training import RunConfig, evaluate, train_all
 from npgpe.training.rundir import write_json
 
 CRAWLING = 0.15  # m/s: the README's "crawls" (issue: each greedy ≥ 0.15 m/s)
+STANDING = 0.005  # m per agent step: a fall's standstill (tools/crawler_falls.py)
 GREEDY_STEPS = 500  # the crawler's greedy evaluation
 
 
@@ -65,7 +67,7 @@ def summary(cells: list[dict]) -> dict:
         final = np.concatenate([c["final_m_per_step"] for c in mine])
         greedy = np.concatenate([c["greedy_m_per_s"] for c in mine])
         out[label] = {"seeds": [c["seed"] for c in mine], "trials": int(len(greedy)),
-                      "crawling_greedy": int(np.sum(greedy >= CRAWLING)),
+                      "crawling_greedy": int(np.sum(greedy >= CRAWLING)), "standing_final": int(np.sum(final < STANDING)),
                       "final_mean": float(final.mean()), "final_se": float(final.std(ddof=1) / math.sqrt(len(final))),
                       "greedy_mean": float(greedy.mean()), "greedy_se": float(greedy.std(ddof=1) / math.sqrt(len(greedy)))}
     return out
@@ -110,12 +112,13 @@ def main(argv=None) -> int:
             cells.append(finished)
             cells.sort(key=lambda c: (-math.inf if c["time_limit"] == "inf" else -float(c["time_limit"]), c["seed"]))
             write_json(args.out, {"description": __doc__.split("\n\n")[1].replace("\n", " "), "command": command,
-                                  "settings": settings, "crawling_m_per_s": CRAWLING, "greedy_steps": GREEDY_STEPS,
+                                  "settings": settings, "crawling_m_per_s": CRAWLING, "standing_m_per_step": STANDING, "greedy_steps": GREEDY_STEPS,
                                   "summary": summary(cells), "cells": cells})
             print(f"T = {finished['time_limit']}, seed {finished['seed']}: greedy "
                   f"{np.round(finished['greedy_m_per_s'], 3).tolist()} m/s", flush=True)
     for label, row in summary(cells).items():
-        print(f"T = {label}: {row['crawling_greedy']} of {row['trials']} greedy crawl; final "
+        print(f"T = {label}: {row['crawling_greedy']} of {row['trials']} greedy crawl, {row['standing_final']} stand "
+              f"still while exploring; final "
               f"{row['final_mean']:.4f} ± {row['final_se']:.4f} m/step, greedy {row['greedy_mean']:.3f} m/s")
     return 0
 

@@ -29,6 +29,7 @@ def test_restart_study_tiny(tmp_path):
     study = json.loads(out.read_text())
     cells = {c["time_limit"]: c for c in study["cells"]}
     assert set(cells) == {"inf", "30"} and study["summary"]["inf"]["trials"] == 2
+    assert study["summary"]["inf"]["standing_final"] == sum(f < 0.005 for f in cells["inf"]["final_m_per_step"])
     # the continuing cell is an ordinary run: its greedy speed is the run's own greedy evaluation
     run = npgpe.train({"task": "crawler", "learner": "npg-u", "steps": 600, "trials": 2, "seed": 4,
                        "greedy_steps": 500})
