@@ -4,7 +4,9 @@
 to read C and write g (eq. (5), line 5), read z̃ and g and write z̃ (line 6), read θ and z̃ and write
 θ (line 7): eight streaming passes over d numbers at least. The floor is those eight passes timed as
 three in-place numpy calls on arrays of size d, in the same process and in alternation with the
-step, so that the ratio step / floor is measured under the same load.
+step, so that the ratio step / floor is measured under the same load. Where numba is installed the
+step is timed twice, on eq. (5)'s numpy path and on its compiled kernel (npgpe.algorithms.compiled,
+the same numbers), in the same alternation.
 
     python tools/bench_npgw_step.py [--sizes 102 840 2000] [--repeats 9] [--out-json ...]
 """
@@ -24,7 +26,7 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from npgpe.algorithms import make_learner  # noqa: E402
+from npgpe.algorithms import compiled, make_learner  # noqa: E402
 
 
 class _Controller:
@@ -44,12 +46,23 @@ def _seconds_per_call(call, calls: int) -> float:
 
 
 def measure(n: int, repeats: int, calls: int) -> dict:
+    paths = ["numpy", "compiled"] if compiled.available() and n >= compiled.COMPILED_FROM else ["numpy"]
     learner = make_learner("npg-w", _Controller(n), [np.random.default_rng(0)])
     reward = np.array([1e-3])
+    use_kernel = compiled.available
 
-    def step():
-        learner.ask()
-        learner.tell(reward)
+    def step_on(path):
+        def step():
+            learner.ask()
+            learner.tell(reward)
+
+        def on_path():
+            compiled.available = (lambda: False) if path == "numpy" else use_kernel
+            try:
+                step()
+            finally:
+                compiled.available = use_kernel
+        return on_path
 
     d = learner.theta.shape[1]
     c, g, z, theta = (np.random.default_rng(k).normal(size=(1, d)) for k in range(4))
@@ -59,16 +72,22 @@ def measure(n: int, repeats: int, calls: int) -> dict:
         np.add(z, g, out=z)  # read z̃, g, write z̃
         np.add(theta, z, out=theta)  # read θ, z̃, write θ
 
+    steps = {path: step_on(path) for path in paths}
     for _ in range(3):
-        step()
+        for step in steps.values():
+            step()
         floor()
-    steps, floors = [], []
-    for _ in range(repeats):  # alternated: the same load on both
-        steps.append(_seconds_per_call(step, calls))
+    times, floors = {path: [] for path in paths}, []
+    for _ in range(repeats):  # alternated: the same load on every path and the floor
+        for path, step in steps.items():
+            times[path].append(_seconds_per_call(step, calls))
         floors.append(_seconds_per_call(floor, calls))
-    s, f = float(np.median(steps)), float(np.median(floors))
-    return {"n": n, "d": d, "step_ms": s * 1e3, "floor_ms": f * 1e3, "step_over_floor": s / f,
-            "step_ms_all": [x * 1e3 for x in steps], "floor_ms_all": [x * 1e3 for x in floors]}
+    f = float(np.median(floors))
+    row = {"n": n, "d": d, "floor_ms": f * 1e3, "floor_ms_all": [x * 1e3 for x in floors]}
+    for path in paths:
+        s = float(np.median(times[path]))
+        row[path] = {"step_ms": s * 1e3, "step_over_floor": s / f, "step_ms_all": [x * 1e3 for x in times[path]]}
+    return row
 
 
 def main(argv=None) -> int:
@@ -85,8 +104,9 @@ def main(argv=None) -> int:
     for n in args.sizes:
         row = measure(n, args.repeats, args.calls)
         rows.append(row)
-        print(f"n = {n:>5} (d = {row['d']:>8}): step {row['step_ms']:8.3f} ms, floor {row['floor_ms']:7.3f} ms, "
-              f"step / floor {row['step_over_floor']:.2f}", flush=True)
+        steps = ", ".join(f"{path} step {row[path]['step_ms']:8.3f} ms ({row[path]['step_over_floor']:.2f} × floor)"
+                          for path in ("numpy", "compiled") if path in row)
+        print(f"n = {n:>5} (d = {row['d']:>8}): floor {row['floor_ms']:7.3f} ms; {steps}", flush=True)
     if args.out_json is not None:
         args.out_json.parent.mkdir(parents=True, exist_ok=True)
         args.out_json.write_text(json.dumps({"rows": rows, "command": " ".join(

@@ -20,6 +20,8 @@ from functools import lru_cache
 
 import numpy as np
 
+from npgpe.algorithms import compiled
+
 LOG_2PI = float(np.log(2.0 * np.pi))
 
 
@@ -175,9 +177,17 @@ def natural_cholesky_gradient(xi: np.ndarray, packed: np.ndarray, out: np.ndarra
     of C's rows, and T_0 = Cᵀξ is Algorithm 1's draw. T_i is zero left of column i, so it is kept
     packed like C: the sum runs row by row from the last (one vector addition per row, in a fixed
     order, so a trial's numbers do not depend on how many trials share the call), and nothing of
-    size n × n is formed.
+    size n × n is formed. From ``compiled.COMPILED_FROM`` parameters on, where numba is installed, a
+    compiled kernel does the same arithmetic in the same order in one pass (the same numbers).
     """
     n = xi.shape[-1]
+    if n >= compiled.COMPILED_FROM and compiled.available() and xi.ndim == 2 and xi.dtype == packed.dtype == float:
+        out = np.empty_like(packed) if out is None else out
+        if packed.strides[-1] == out.strides[-1] == packed.itemsize:  # rows contiguous (θ's C part is)
+            c_xi, running = np.empty_like(xi), np.empty(n)
+            for k in range(len(xi)):  # the same numbers in one pass, trial by trial
+                compiled.natural_cholesky_gradient_row(xi[k], packed[k], c_xi[k], out[k], running)
+            return c_xi, out
     sums = _running_sums(xi.shape)
     xi_at = np.repeat(xi, sums.counts, axis=-1)  # ξ_i at each entry (i, j) of row i
     tail = np.multiply(xi_at, packed, out=sums.tail)  # ξ_i C_ij, then T_i's entries in place

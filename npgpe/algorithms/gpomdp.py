@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from npgpe.algorithms import compiled
 from npgpe.algorithms.base import Hparams, LearnerBase, choice, number
 from npgpe.algorithms.reward_baselines import KINDS as BASELINE_KINDS
 from npgpe.algorithms.reward_baselines import make_baseline
@@ -98,9 +99,17 @@ class GPOMDP(LearnerBase):
         if not self.has_eligibility:
             raise ValueError(f"{self.name}: {self._FEEDBACK}() needs a preceding {self._DRAW}()")
         eligibility, updated = self.precondition(self.eligibility)
+        baseline_used = self.reward_baseline.value(r)  # b_{t−1}; r_1 at the first step
+        if move and self._fused_update(baseline_used):
+            theta, trace = np.empty_like(self.theta), np.empty_like(self.trace)
+            advantage = np.ascontiguousarray(r - baseline_used[:, 0])
+            if not compiled.gpomdp_step(self.theta, self.trace, eligibility, self.beta, advantage, self.step_sizes,
+                                        theta, trace):
+                self._raise_if_not_finite(trace=trace, theta=theta)
+            self._commit(r, eligibility, self._floor_exploration(theta), trace, updated)
+            return
         trace = np.multiply(self.trace, self.beta)
         trace += eligibility  # z̃_t = β z̃_{t−1} + g_t
-        baseline_used = self.reward_baseline.value(r)  # b_{t−1}; r_1 at the first step
         with np.errstate(over="ignore", invalid="ignore"):  # non-finite θ is caught just below
             if move:
                 step = (r[:, None] - baseline_used) * self.step_sizes
@@ -110,9 +119,19 @@ class GPOMDP(LearnerBase):
                 theta = self._floor_exploration(self.theta.copy())
         if np.count_nonzero(np.isfinite(theta)) != theta.size:  # a non-finite z̃ makes θ non-finite too
             self._raise_if_not_finite(trace=trace, theta=theta)
+        self._commit(r, eligibility, theta, trace, updated)
+
+    def _commit(self, r, eligibility, theta, trace, updated) -> None:
+        """The step's new state, once it is known to be finite."""
         self.reward_baseline.update(r, eligibility)
         self.theta, self.trace = theta, trace
         for key, value in updated.items():
             setattr(self, key, value)
         self.steps += 1
         self.has_eligibility = np.array(False)
+
+    def _fused_update(self, baseline_used: np.ndarray) -> bool:
+        """Whether this step's θ and z̃ can come from ``compiled.gpomdp_step`` (the same numbers): numba
+        installed, a large θ, one baseline number per trial, and the paper's unlimited step."""
+        return (self.theta.shape[1] >= compiled.COMPILED_FROM and compiled.available()
+                and baseline_used.shape == (self.n_trials, 1) and type(self).limit_step is GPOMDP.limit_step)
