@@ -5,7 +5,9 @@ linear policy) those n calls cost more than the arithmetic. The kernel here does
 in the same order in one pass over C (read once, g written once, the running sum T held in one row
 of n numbers); the GPOMDP update (z̃ and θ, Algorithm 1's lines 6 and 7) is one pass over θ's d
 numbers where numpy makes five. Their results are the numpy path's bit for bit (tests/algorithms/test_compiled.py)
-and a run gives the same numbers with or without numba. The numpy code in ``distributions`` stays the
+and a run gives the same numbers with or without numba (for finite inputs: NaN payloads may differ,
+and the kernels raise no floating-point warnings). Shapes are checked by the callers, which take the
+numpy path for anything but the layouts below. The numpy code in ``distributions`` stays the
 reference and the path taken where numba is not installed, for small n (where it is already fast and
 a compile would cost more than it saves), or with ``NPGPE_COMPILED=0``.
 """
@@ -27,13 +29,22 @@ except ImportError:
     numba = None
 
 
+def _jit(function):
+    """numba's nopython compile, cached on disk where numba can write its cache (else compiled per process)."""
+    options = {"fastmath": False, "boundscheck": False, "nogil": True}
+    try:
+        return numba.njit(cache=True, **options)(function)
+    except RuntimeError:  # "cannot cache function ...: no locator available" (no writable cache directory)
+        return numba.njit(cache=False, **options)(function)
+
+
 def available() -> bool:
     """Whether the compiled kernels can be used in this process."""
     return numba is not None
 
 
 if numba is not None:
-    @numba.njit(cache=True, fastmath=False, boundscheck=False, nogil=True)
+    @_jit
     def natural_cholesky_gradient_row(xi, packed, c_xi, out, running):  # pragma: no cover (compiled)
         """``distributions.natural_cholesky_gradient`` for one trial: ξ (n,), C packed (n(n+1)/2,); Cᵀξ
         into ``c_xi`` (n,) and eq. (5) into ``out`` (n(n+1)/2,); ``running`` (n,) is workspace. All
@@ -59,11 +70,12 @@ if numba is not None:
                 out_row[j] = x * t - decay * c
         c_xi[:] = running
 
-    @numba.njit(cache=True, fastmath=False, boundscheck=False, nogil=True)
+    @_jit
     def gpomdp_step(theta, trace, eligibility, beta, advantage, step_sizes, new_theta, new_trace):  # pragma: no cover
         """``GPOMDP.reinforce``'s arithmetic for a baseline of one number per trial, in one pass:
         z̃' = β z̃ + g and θ' = θ + ((r − b) α_i) z̃' into ``new_trace`` and ``new_theta``; whether
-        every entry of both is finite."""
+        every entry of θ' is finite (the caller re-checks θ' the numpy way, after the exploration
+        floor, when it is not)."""
         finite = True
         trials, d = theta.shape
         for k in range(trials):

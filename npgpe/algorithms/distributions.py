@@ -181,7 +181,9 @@ def natural_cholesky_gradient(xi: np.ndarray, packed: np.ndarray, out: np.ndarra
     compiled kernel does the same arithmetic in the same order in one pass (the same numbers).
     """
     n = xi.shape[-1]
-    if n >= compiled.COMPILED_FROM and compiled.available() and xi.ndim == 2 and xi.dtype == packed.dtype == float:
+    shape = (len(xi), n * (n + 1) // 2) if xi.ndim == 2 else None
+    if (n >= compiled.COMPILED_FROM and compiled.available() and packed.shape == shape
+            and xi.dtype == packed.dtype == float and (out is None or out.shape == shape)):
         out = np.empty_like(packed) if out is None else out
         if packed.strides[-1] == out.strides[-1] == packed.itemsize:  # rows contiguous (θ's C part is)
             c_xi, running = np.empty_like(xi), np.empty(n)

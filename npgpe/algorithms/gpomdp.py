@@ -100,13 +100,15 @@ class GPOMDP(LearnerBase):
             raise ValueError(f"{self.name}: {self._FEEDBACK}() needs a preceding {self._DRAW}()")
         eligibility, updated = self.precondition(self.eligibility)
         baseline_used = self.reward_baseline.value(r)  # b_{t−1}; r_1 at the first step
-        if move and self._fused_update(baseline_used):
+        if move and self._fused_update(baseline_used, eligibility):
             theta, trace = np.empty_like(self.theta), np.empty_like(self.trace)
             advantage = np.ascontiguousarray(r - baseline_used[:, 0])
-            if not compiled.gpomdp_step(self.theta, self.trace, eligibility, self.beta, advantage, self.step_sizes,
-                                        theta, trace):
+            finite = compiled.gpomdp_step(self.theta, self.trace, eligibility, self.beta, advantage, self.step_sizes,
+                                          theta, trace)
+            theta = self._floor_exploration(theta)  # diag ≥ min_std; then the numpy path's check, where needed
+            if not finite and np.count_nonzero(np.isfinite(theta)) != theta.size:
                 self._raise_if_not_finite(trace=trace, theta=theta)
-            self._commit(r, eligibility, self._floor_exploration(theta), trace, updated)
+            self._commit(r, eligibility, theta, trace, updated)
             return
         trace = np.multiply(self.trace, self.beta)
         trace += eligibility  # z̃_t = β z̃_{t−1} + g_t
@@ -130,8 +132,10 @@ class GPOMDP(LearnerBase):
         self.steps += 1
         self.has_eligibility = np.array(False)
 
-    def _fused_update(self, baseline_used: np.ndarray) -> bool:
+    def _fused_update(self, baseline_used: np.ndarray, eligibility: np.ndarray) -> bool:
         """Whether this step's θ and z̃ can come from ``compiled.gpomdp_step`` (the same numbers): numba
-        installed, a large θ, one baseline number per trial, and the paper's unlimited step."""
+        installed, a large θ, one baseline number per trial, the paper's unlimited step, and the shapes
+        the kernel indexes without bounds checks."""
         return (self.theta.shape[1] >= compiled.COMPILED_FROM and compiled.available()
-                and baseline_used.shape == (self.n_trials, 1) and type(self).limit_step is GPOMDP.limit_step)
+                and baseline_used.shape == (self.n_trials, 1) and type(self).limit_step is GPOMDP.limit_step
+                and "limit_step" not in vars(self) and eligibility.shape == self.theta.shape == self.trace.shape)
