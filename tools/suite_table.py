@@ -4,8 +4,12 @@ For each run (one learner, its trials): the greedy return of each trial (10 eval
 seeds training never used, result.json), the mean ± s.e. over the trials, the final training return
 (the episodes that ended in the last 10 % of the steps), the wall time and the trial-steps per second;
 rows of a task sorted by the mean greedy return. Writes the JSON and prints a markdown table per task.
+``--keep TABLE``: the rows of an earlier table of this tool are kept for the (task, learner) pairs
+that none of the runs given covers (runs finished in an earlier session, whose directories are gone);
+a kept row says so (``kept_from``).
 
     python tools/suite_table.py runs/suite-1m/swimmer-* --out-json docs/results/suite_1m_swimmer.json
+        [--keep docs/results/suite_1m_swimmer.json]
 """
 
 from __future__ import annotations
@@ -33,6 +37,21 @@ def row(path: Path) -> dict:
             "trial_steps_per_second": result["trial_steps_per_second"]}
 
 
+def kept_rows(table: Path) -> list[dict]:
+    """The rows of an earlier table, each marked with the table it came from."""
+    import json
+
+    try:
+        rows = json.loads(table.read_text())["rows"]
+        if not all(isinstance(r, dict) and {"task", "learner", "greedy_return"} <= r.keys() for r in rows):
+            raise ValueError
+    except OSError as error:
+        raise ValueError(f"cannot read --keep {table}: {error.strerror or error}") from None
+    except (ValueError, KeyError, TypeError):
+        raise ValueError(f"--keep {table} is not a table written by this tool") from None
+    return [{**r, "kept_from": r.get("kept_from", str(table))} for r in rows]
+
+
 def markdown(rows: list[dict]) -> str:
     lines = []
     for task in sorted({r["task"] for r in rows}):
@@ -54,12 +73,16 @@ def main(argv: list[str] | None = None) -> int:
     parser = Parser(description=__doc__.splitlines()[0])
     parser.add_argument("runs", nargs="+", type=Path, metavar="RUN_DIR")
     parser.add_argument("--out-json", type=Path, required=True)
+    parser.add_argument("--keep", type=Path, metavar="TABLE", help="an earlier table whose other rows are kept")
     try:
         args = parser.parse_args(argv)
         finished = [p for p in args.runs if (p / "result.json").is_file()]
-        if not finished:
+        kept = kept_rows(args.keep) if args.keep is not None else []
+        if not finished and not kept:
             raise ValueError("none of the run directories given has finished (no result.json)")
         rows = [row(p) for p in finished]
+        covered = {(r["task"], r["learner"]) for r in rows}
+        rows += [r for r in kept if (r["task"], r["learner"]) not in covered]
         write_json(args.out_json, {"description": __doc__.splitlines()[0], "rows": rows,
                                    "unfinished": [str(p) for p in args.runs if p not in finished]})
     except (UsageError, ValueError) as error:

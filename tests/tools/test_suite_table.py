@@ -38,3 +38,21 @@ def test_no_finished_run_is_one_line_and_exit_2(tmp_path):
     done = _tool(tmp_path / "nothing", "--out-json", tmp_path / "t.json")
     assert done.returncode == 2 and done.stderr.count("\n") == 1 and "no result.json" in done.stderr
     assert not (tmp_path / "t.json").exists()
+
+
+def test_keep_carries_the_rows_of_an_earlier_table_that_no_run_replaces(tmp_path):
+    runs = {}
+    for learner in ("ars", "snes"):
+        runs[learner] = tmp_path / f"swimmer-{learner}"
+        npgpe.train({"task": "swimmer", "learner": learner, "steps": 2000, "trials": 2, "seed": 6}, out=runs[learner])
+    assert _tool(runs["ars"], runs["snes"], "--out-json", tmp_path / "old.json").returncode == 0
+    old = {r["learner"]: r for r in json.loads((tmp_path / "old.json").read_text())["rows"]}
+    again = _tool(runs["ars"], "--out-json", tmp_path / "new.json", "--keep", tmp_path / "old.json")
+    assert again.returncode == 0, again.stderr
+    new = {r["learner"]: r for r in json.loads((tmp_path / "new.json").read_text())["rows"]}
+    assert new["snes"]["kept_from"] == str(tmp_path / "old.json") and "kept_from" not in new["ars"]
+    assert new["snes"]["greedy_return"] == old["snes"]["greedy_return"] and len(new) == 2
+    (tmp_path / "bad.json").write_text('{"rows": [1]}')
+    bad = _tool(runs["ars"], "--out-json", tmp_path / "x.json", "--keep", tmp_path / "bad.json")
+    assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "not a table" in bad.stderr
+    assert not (tmp_path / "x.json").exists()
