@@ -5,7 +5,7 @@
     distributions      μ(w̃|θ): Cholesky and diagonal Gaussians; eq. (5), once
     reward_baselines   b of θ ← θ + α (r − b) z̃: average, optimal, optimal-per-parameter
     gpomdp             the trace and update shared by the online learners (section 2.3)
-    npgpe              NPG(w) = NPGPE (Algorithm 1) and its variants: npg-w-diag, npg-w-bounded, vpg-w
+    npgpe              NPG(w) = NPGPE (Algorithm 1) and its variants: npg-w-diag, npg-w-bounded, npg-w-episodic, vpg-w
     control_based      NPG(u) (eq. (3)) and VPG(u)
     nac                NAC(u)
     episodic           ARS, PGPE, SNES, xNES, FD: generations of candidates held H steps each
@@ -19,7 +19,7 @@ from npgpe.algorithms.base import (DivergedError, Hparams, Learner, LearnerBase,
 from npgpe.algorithms.distributions import CholeskyGaussian, DiagonalGaussian, natural_cholesky_gradient
 from npgpe.algorithms.registry import (canonical_name, default_hparams, learner_class, learner_names, make_learner,
                                        register_learner, resolve_hparams)
-from npgpe.algorithms.npgpe import NPGW, VPGW, NPGWBounded, NPGWDiagonal
+from npgpe.algorithms.npgpe import NPGW, VPGW, NPGWBounded, NPGWDiagonal, NPGWEpisodic
 from npgpe.algorithms.control_based import NPGU, VPGU
 from npgpe.algorithms.nac import NACU
 from npgpe.algorithms.episodic import ARS, PGPE, SNES, XNES, FiniteDifference, nes_utilities
@@ -30,6 +30,6 @@ EPISODIC_LEARNERS = ("ars", "pgpe", "cma-es", "sep-cma-es", "snes", "xnes", "fd"
 
 __all__ = ["ARS", "CMAES", "CholeskyGaussian", "DiagonalGaussian", "DivergedError", "EPISODIC_LEARNERS",
            "FiniteDifference", "Hparams", "Learner", "LearnerBase", "NACU", "NPGU", "NPGW", "NPGWBounded",
-           "NPGWDiagonal", "PGPE", "SNES", "SepCMAES", "VPGU", "VPGW", "XNES", "canonical_name", "choice",
+           "NPGWDiagonal", "NPGWEpisodic", "PGPE", "SNES", "SepCMAES", "VPGU", "VPGW", "XNES", "canonical_name", "choice",
            "default_hparams", "is_parameter_based", "learner_class", "learner_names", "make_learner",
            "natural_cholesky_gradient", "nes_utilities", "number", "register_learner", "resolve_hparams"]

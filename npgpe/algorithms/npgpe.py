@@ -3,6 +3,8 @@
     npg-w (= npgpe)  w̃ ~ N(w, CᵀC), g = F⁻¹∇log μ by eq. (5)       Algorithm 1
     npg-w-diag       w̃ ~ Π N(w_i, σ_i²), g = (w̃ − w, ½(ξ² − 1)σ)   the O(n) variant of section 3.3
     npg-w-bounded    Algorithm 1 with ‖ΔC‖_F ≤ κ‖C‖_F per update    beyond the paper
+    npg-w-episodic   one w̃ held per episode (or H steps), eq. (5)   beyond the paper
+                     on its return; optionally antithetic pairs
     vpg-w            w̃ ~ N(w, CᵀC), g = ∇log μ                       the vanilla baseline of section 4
 
 θ = ⟨w, C⟩ of dimension n(n+3)/2 in the layout of ``distributions.flatten_cholesky``
@@ -15,9 +17,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from npgpe.algorithms.base import diagonal_positions, number, ordered_dot
+from npgpe.algorithms.base import Hparams, diagonal_positions, number, ordered_dot
 from npgpe.algorithms.distributions import (CholeskyGaussian, DiagonalGaussian, flatten_cholesky,
                                             natural_cholesky_gradient, vanilla_cholesky_gradient)
+from npgpe.algorithms.generational import Generational, horizon_field, init_mean_field
 from npgpe.algorithms.gpomdp import GPOMDP, GPOMDPHparams
 from npgpe.algorithms.registry import register_learner
 
@@ -135,7 +138,91 @@ class NPGWBounded(NPGW):
         return np.concatenate([step[:, :n], scale[:, None] * factor_step], axis=1)
 
 
+@dataclass
+class EpisodicHparams(Hparams):
+    """Episodic NPG(w): one draw per episode (beyond the paper)."""
+
+    horizon: int = horizon_field()
+    samples: int = number(1, 1, integer=True, doc="draws ξ_j per update (each held one episode, or H steps)")
+    symmetric: int = number(0, 0, 1, integer=True, doc="1: each draw is also held as −ξ_j (antithetic pairs)")
+    alpha: float = number(0.1, 0.0, low_open=True, doc="α, step size")
+    exploration_step: float = number(1.0, 0.0, doc="α_C / α: step of C relative to w's (paper: 1)")
+    baseline_rate: float = number(0.1, 0.0, 1.0, low_open=True, doc="ρ: b ← b + ρ (mean fitness − b)")
+    init_mean: float = init_mean_field()
+    init_std: float = number(0.5, 0.0, low_open=True, doc="σ₀, initial C = σ₀I")
+    min_std: float = number(1e-3, 0.0, low_open=True, doc="floor on the diagonal of C")
+
+
+class NPGWEpisodic(Generational):
+    """Beyond the paper: NPG(w) with one sample held per episode (issue "NPGPE in high dimensions").
+
+    Each update, per trial: ξ_j ~ N(0, I) for j = 1..P (with ``symmetric``, the pairs ξ_j, −ξ_j),
+    w̃_j = w + Cᵀξ_j held for one whole episode (H agent steps on a continuing task), fitness F_j its
+    return (mean reward); with g_j = F_θ⁻¹∇_θ log μ(w̃_j|θ) = (w̃_j − w, eq. (5)) and b a moving
+    average of the fitness (the first generation's mean to start),
+
+        θ ← θ + α (1/P) Σ_j (F_j − b) g_j         (C's part scaled by exploration_step; diag C ≥ min_std)
+        b ← b + ρ (mean_j F_j − b)
+
+    i.e. Algorithm 1 with β = 0 and the step taken per episode on its return, not per agent step on
+    r_t. With antithetic pairs the w part is (F₊ − F₋) Cᵀξ (b cancels) and the C part
+    (F₊ + F₋ − 2b) eq. (5)(ξ), since eq. (5) is even in ξ.
+    """
+
+    name = "npg-w-episodic"
+    Hparams = EpisodicHparams
+    _STATE = Generational._STATE + ("params", "xi", "natural", "baseline")
+
+    def _population_size(self) -> int:
+        return self.hparams["samples"] * (2 if self.hparams["symmetric"] else 1)
+
+    def _start(self) -> None:
+        K, n, P = self.n_trials, self.n_params, self.population_size
+        start = flatten_cholesky(np.full(n, self.hparams["init_mean"]), self.hparams["init_std"] * np.eye(n))
+        self.params = np.tile(start, (K, 1))  # θ = ⟨w, C⟩, C packed row by row
+        self.xi = np.zeros((K, P, n))
+        self.natural = np.zeros((K, P, start.size))  # g_j of the generation held
+        self.baseline = np.full(K, np.nan)
+        self._floor_at = n + diagonal_positions(n)
+
+    def _propose(self, k):
+        n, h = self.n_params, self.hparams
+        xi = self.rngs[k].standard_normal((h["samples"], n))
+        if h["symmetric"]:
+            xi = np.stack([xi, -xi], axis=1).reshape(-1, n)  # ξ_1, −ξ_1, ξ_2, −ξ_2, ...
+        w, chol = self.params[k, :n], np.tile(self.params[k, n:], (len(xi), 1))
+        natural = np.empty((len(xi), self.params.shape[1]))
+        c_xi, _ = natural_cholesky_gradient(xi, chol, out=natural[:, n:])  # Cᵀξ_j, and eq. (5) into g_j's C part
+        w_tilde = c_xi + w
+        np.subtract(w_tilde, w, out=natural[:, :n])  # g_j's w part: w̃_j − w
+        self.xi[k], self.natural[k] = xi, natural
+        return w_tilde
+
+    def _update(self, k, fitness):
+        h, n = self.hparams, self.n_params
+        baseline = self.baseline[k] if np.isfinite(self.baseline[k]) else fitness.mean()
+        step = np.zeros(self.params.shape[1])
+        for advantage, g in zip(fitness - baseline, self.natural[k]):  # Σ_j (F_j − b) g_j, summed j = 1, 2, ...
+            step += advantage * g
+        step /= len(fitness)
+        step[:n] *= h["alpha"]
+        step[n:] *= h["alpha"] * h["exploration_step"]
+        params = self.params[k] + step
+        params[self._floor_at] = np.maximum(params[self._floor_at], h["min_std"])
+        return {"params": params, "baseline": np.array(baseline + h["baseline_rate"] * (fitness.mean() - baseline))}
+
+    def _mean(self, k):
+        return self.params[k, :self.n_params].copy()
+
+    def _theta(self, k):
+        return self.params[k].copy()
+
+    def _scale_of(self, theta):
+        return CholeskyGaussian.from_theta(theta, self.n_params).std
+
+
 register_learner("npg-w", NPGW, aliases=("npgpe",))
 register_learner("npg-w-diag", NPGWDiagonal)
 register_learner("npg-w-bounded", NPGWBounded)
+register_learner("npg-w-episodic", NPGWEpisodic)
 register_learner("vpg-w", VPGW)

@@ -1,0 +1,88 @@
+"""Episodic NPG(w) (npg-w-episodic, beyond the paper): one draw held per episode, Algorithm 1's natural
+eligibility (eq. (5)) weighted by the episode's return. Checked against eq. (5) written densely here,
+not through the library's packed implementation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from npgpe.algorithms import make_learner
+from npgpe.algorithms.distributions import unflatten_cholesky
+
+
+class ParameterSpace:
+    n_controls, n_state = 1, 1
+
+    def __init__(self, n):
+        self.n_params = n
+
+
+def dense_natural_eligibility(w, chol, w_tilde):
+    """(w̃ − w, eq. (5)) for C upper triangular: ξ = C⁻ᵀ(w̃ − w), (triu(ξξᵀ) − ½diag(ξξᵀ) − ½I) C."""
+    xi = np.linalg.solve(chol.T, w_tilde - w)
+    outer = np.outer(xi, xi)
+    factor = np.triu(outer) - 0.5 * np.diag(np.diag(outer)) - 0.5 * np.eye(len(w))
+    return w_tilde - w, factor @ chol
+
+
+def fitness(w_tilde):
+    return -((w_tilde - np.array([1.0, -2.0, 0.5])) ** 2).sum()
+
+
+@pytest.mark.parametrize("symmetric", [0, 1])
+def test_two_generations_take_the_natural_gradient_step_on_their_returns(symmetric):
+    hp = {"samples": 3, "symmetric": symmetric, "horizon": 1, "alpha": 0.05, "exploration_step": 0.5,
+          "baseline_rate": 0.3, "init_std": 0.7, "init_mean": 0.2}
+    learner = make_learner("npg-w-episodic", ParameterSpace(3), [np.random.default_rng(11)], **hp)
+    n, P = 3, learner.population_size
+    assert P == 3 * (1 + symmetric)
+    theta, baseline = learner.theta[0].copy(), None
+    for _ in range(2):
+        w, chol = unflatten_cholesky(theta, n)
+        asked, scores = [], []
+        for _ in range(P):
+            w_tilde = learner.ask()[0]
+            asked.append(w_tilde)
+            scores.append(fitness(w_tilde))
+            learner.tell(np.array([scores[-1]]))
+        scores = np.array(scores)
+        if symmetric:  # ξ, −ξ: the pair's candidates mirror each other about w
+            pairs = np.array(asked)[0::2] + np.array(asked)[1::2]
+            np.testing.assert_allclose(pairs, np.broadcast_to(2 * w, pairs.shape), atol=1e-12)
+        baseline = scores.mean() if baseline is None else baseline
+        step_w, step_c = np.zeros(n), np.zeros((n, n))
+        for w_tilde, score in zip(asked, scores):
+            g_w, g_c = dense_natural_eligibility(w, chol, w_tilde)
+            step_w += (score - baseline) * g_w / P
+            step_c += (score - baseline) * g_c / P
+        new_w, new_chol = w + hp["alpha"] * step_w, chol + hp["alpha"] * hp["exploration_step"] * step_c
+        got_w, got_chol = unflatten_cholesky(learner.theta[0], n)
+        np.testing.assert_allclose(got_w, new_w, rtol=1e-11, atol=1e-13)
+        np.testing.assert_allclose(got_chol, np.triu(new_chol), rtol=1e-11, atol=1e-13)
+        baseline = baseline + hp["baseline_rate"] * (scores.mean() - baseline)
+        theta = learner.theta[0].copy()
+    assert learner.generations[0] == 2
+
+
+def test_it_climbs_a_quadratic_in_parameter_space():
+    learner = make_learner("npg-w-episodic", ParameterSpace(3), [np.random.default_rng(k) for k in range(3)],
+                           samples=2, symmetric=1, horizon=1, alpha=0.05, init_std=0.5)
+    target = np.array([1.0, -2.0, 0.5])
+    start = np.abs(learner.mean_params - target).max()
+    for _ in range(4000):
+        w = learner.ask()
+        learner.tell(-((w - target) ** 2).sum(axis=1))
+    assert np.abs(learner.mean_params - target).max() < 0.05 * start
+
+
+def test_a_generation_on_an_episodic_task_is_scored_by_its_returns():
+    learner = make_learner("npg-w-episodic", ParameterSpace(2), [np.random.default_rng(3)], samples=2)
+    learner.episodic = True
+    before = learner.theta.copy()
+    for episode in range(2):  # two episodes of 3 steps: one candidate each, then the update
+        for _ in range(3):
+            learner.ask()
+            learner.tell(np.array([1.0 + episode]))
+        learner.end_episodes(np.array([True]))
+    assert learner.generations[0] == 1 and not np.array_equal(learner.theta, before)
