@@ -33,7 +33,7 @@ def row(path: Path) -> dict:
             "greedy_return": mean_se(result["greedy_average_reward_per_trial"]),
             "final_training_return_per_trial": result["final_average_reward_per_trial"],
             "final_training_return": mean_se(result["final_average_reward_per_trial"]),
-            "diverged": bool(result.get("diverged", False)), "wall_seconds": result["wall_seconds"],
+            "diverged": bool(result.get("diverged", False)), "stop_reason": result.get("stop_reason"), "wall_seconds": result["wall_seconds"],
             "trial_steps_per_second": result["trial_steps_per_second"]}
 
 
@@ -61,6 +61,10 @@ def markdown(rows: list[dict]) -> str:
                   "final training return | wall, trial-steps/s |", "|---|---|---|---|---|---|"]
         for r in mine:
             g, f = r["greedy_return"], r["final_training_return"]
+            if r["diverged"]:
+                why = " ".join(str(r.get("stop_reason") or "not finite").split())
+                lines.append(f"| {r['learner']} | {r['trials']} × {r['steps']:,} | diverged ({why}) | | | |")
+                continue
             lines.append(f"| {r['learner']} | {r['trials']} × {r['steps']:,} | {g['mean']:.1f} ± {g['se']:.1f} | "
                          + ", ".join(f"{x:.0f}" for x in r["greedy_return_per_trial"])
                          + f" | {f['mean']:.1f} ± {f['se']:.1f} | {r['wall_seconds']:.0f} s, "

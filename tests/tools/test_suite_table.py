@@ -56,3 +56,14 @@ def test_keep_carries_the_rows_of_an_earlier_table_that_no_run_replaces(tmp_path
     bad = _tool(runs["ars"], "--out-json", tmp_path / "x.json", "--keep", tmp_path / "bad.json")
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "not a table" in bad.stderr
     assert not (tmp_path / "x.json").exists()
+
+
+def test_a_diverged_run_is_a_row_that_says_so(tmp_path):
+    """VPG(w)'s generic defaults on Swimmer, seed 3000: the trace overflows at step 29 (measured)."""
+    run = tmp_path / "swimmer-vpg-w"
+    npgpe.train({"task": "swimmer", "learner": "vpg-w", "steps": 300, "trials": 1, "seed": 3000}, out=run)
+    done = _tool(run, "--out-json", tmp_path / "t.json")
+    assert done.returncode == 0, done.stderr
+    (row,) = json.loads((tmp_path / "t.json").read_text())["rows"]
+    assert row["diverged"] and "not finite" in row["stop_reason"]
+    assert "| vpg-w | 1 × 300 | diverged (vpg-w: trace of trial 0 is not finite" in done.stdout
