@@ -4,8 +4,8 @@ For each run (one learner, its trials): the greedy return of each trial (10 eval
 seeds training never used, result.json), the mean ± s.e. over the trials, the final training return
 (the episodes that ended in the last 10 % of the steps), the wall time and the trial-steps per second;
 rows of a task sorted by the mean greedy return. Writes the JSON and prints a markdown table per task.
-``--keep TABLE``: the rows of an earlier table of this tool are kept for the (task, learner) pairs
-that none of the runs given covers (runs finished in an earlier session, whose directories are gone);
+``--keep TABLE``: the rows of an earlier table of this tool are kept for the (task, learner and the
+hyper-parameters its run set) that none of the runs given covers (runs finished in an earlier session, whose directories are gone);
 a kept row says so (``kept_from``).
 
     python tools/suite_table.py runs/suite-1m/swimmer-* --out-json docs/results/suite_1m_swimmer.json
@@ -37,6 +37,16 @@ def row(path: Path) -> dict:
             "trial_steps_per_second": result["trial_steps_per_second"]}
 
 
+def label(r: dict) -> str:
+    """The learner, with the hyper-parameters its run set (``--set``), if any."""
+    given = r.get("config", {}).get("hparams") or {}
+    return r["learner"] + "".join(f" {key}={value}" for key, value in sorted(given.items()))
+
+
+def _key(r: dict) -> tuple[str, str]:
+    return r["task"], label(r)
+
+
 def kept_rows(table: Path) -> list[dict]:
     """The rows of an earlier table, each marked with the table it came from."""
     import json
@@ -63,9 +73,9 @@ def markdown(rows: list[dict]) -> str:
             g, f = r["greedy_return"], r["final_training_return"]
             if r["diverged"]:
                 why = " ".join(str(r.get("stop_reason") or "not finite").split())
-                lines.append(f"| {r['learner']} | {r['trials']} × {r['steps']:,} | diverged ({why}) | | | |")
+                lines.append(f"| {label(r)} | {r['trials']} × {r['steps']:,} | diverged ({why}) | | | |")
                 continue
-            lines.append(f"| {r['learner']} | {r['trials']} × {r['steps']:,} | {g['mean']:.1f} ± {g['se']:.1f} | "
+            lines.append(f"| {label(r)} | {r['trials']} × {r['steps']:,} | {g['mean']:.1f} ± {g['se']:.1f} | "
                          + ", ".join(f"{x:.0f}" for x in r["greedy_return_per_trial"])
                          + f" | {f['mean']:.1f} ± {f['se']:.1f} | {r['wall_seconds']:.0f} s, "
                          f"{r['trial_steps_per_second']:,.0f} |")
@@ -85,8 +95,8 @@ def main(argv: list[str] | None = None) -> int:
         if not finished and not kept:
             raise ValueError("none of the run directories given has finished (no result.json)")
         rows = [row(p) for p in finished]
-        covered = {(r["task"], r["learner"]) for r in rows}
-        rows += [r for r in kept if (r["task"], r["learner"]) not in covered]
+        covered = {_key(r) for r in rows}
+        rows += [r for r in kept if _key(r) not in covered]
         write_json(args.out_json, {"description": __doc__.splitlines()[0], "rows": rows,
                                    "unfinished": [str(p) for p in args.runs if p not in finished]})
     except (UsageError, ValueError) as error:
