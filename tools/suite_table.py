@@ -14,6 +14,7 @@ a kept row says so (``kept_from``).
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
@@ -49,8 +50,6 @@ def _key(r: dict) -> tuple[str, str]:
 
 def kept_rows(table: Path) -> list[dict]:
     """The rows of an earlier table, each marked with the table it came from."""
-    import json
-
     try:
         rows = json.loads(table.read_text())["rows"]
         if not all(isinstance(r, dict) and {"task", "learner", "greedy_return"} <= r.keys() for r in rows):

@@ -171,7 +171,7 @@ class NPGWEpisodic(Generational):
 
     name = "npg-w-episodic"
     Hparams = EpisodicHparams
-    _STATE = Generational._STATE + ("params", "xi", "natural", "baseline")
+    _STATE = Generational._STATE + ("params", "natural", "baseline")
 
     def _population_size(self) -> int:
         return self.hparams["samples"] * (2 if self.hparams["symmetric"] else 1)
@@ -180,10 +180,8 @@ class NPGWEpisodic(Generational):
         K, n, P = self.n_trials, self.n_params, self.population_size
         start = flatten_cholesky(np.full(n, self.hparams["init_mean"]), self.hparams["init_std"] * np.eye(n))
         self.params = np.tile(start, (K, 1))  # θ = ⟨w, C⟩, C packed row by row
-        self.xi = np.zeros((K, P, n))
         self.natural = np.zeros((K, P, start.size))  # g_j of the generation held
         self.baseline = np.full(K, np.nan)
-        self._floor_at = n + diagonal_positions(n)
 
     def _propose(self, k):
         n, h = self.n_params, self.hparams
@@ -195,7 +193,7 @@ class NPGWEpisodic(Generational):
         c_xi, _ = natural_cholesky_gradient(xi, chol, out=natural[:, n:])  # Cᵀξ_j, and eq. (5) into g_j's C part
         w_tilde = c_xi + w
         np.subtract(w_tilde, w, out=natural[:, :n])  # g_j's w part: w̃_j − w
-        self.xi[k], self.natural[k] = xi, natural
+        self.natural[k] = natural
         return w_tilde
 
     def _update(self, k, fitness):
@@ -207,9 +205,11 @@ class NPGWEpisodic(Generational):
         step /= len(fitness)
         step[:n] *= h["alpha"]
         step[n:] *= h["alpha"] * h["exploration_step"]
-        params = self.params[k] + step
-        params[self._floor_at] = np.maximum(params[self._floor_at], h["min_std"])
+        params = self._floor_exploration((self.params[k] + step)[None])[0]  # diag C ≥ min_std
         return {"params": params, "baseline": np.array(baseline + h["baseline_rate"] * (fitness.mean() - baseline))}
+
+    def _diagonal_of_factor(self) -> np.ndarray:
+        return self.n_params + diagonal_positions(self.n_params)
 
     def _mean(self, k):
         return self.params[k, :self.n_params].copy()
