@@ -51,11 +51,11 @@ def measure(n: int, repeats: int, calls: int) -> dict:
     reward = np.array([1e-3])
     use_kernel = compiled.available
 
-    def step_on(path):
-        def step():
-            learner.ask()
-            learner.tell(reward)
+    def step():
+        learner.ask()
+        learner.tell(reward)
 
+    def step_on(path):
         def on_path():
             compiled.available = (lambda: False) if path == "numpy" else use_kernel
             try:
@@ -74,13 +74,13 @@ def measure(n: int, repeats: int, calls: int) -> dict:
 
     steps = {path: step_on(path) for path in paths}
     for _ in range(3):
-        for step in steps.values():
-            step()
+        for timed in steps.values():
+            timed()
         floor()
     times, floors = {path: [] for path in paths}, []
     for _ in range(repeats):  # alternated: the same load on every path and the floor
-        for path, step in steps.items():
-            times[path].append(_seconds_per_call(step, calls))
+        for path, timed in steps.items():
+            times[path].append(_seconds_per_call(timed, calls))
         floors.append(_seconds_per_call(floor, calls))
     f = float(np.median(floors))
     row = {"n": n, "d": d, "floor_ms": f * 1e3, "floor_ms_all": [x * 1e3 for x in floors]}

@@ -1,4 +1,4 @@
-"""Smoke tests of tools/bench_natural_gradient.py, tools/fig2_lqr.py, tools/noise_reward_growth.py, tools/lqr_methods.py,
+"""Smoke tests of tools/bench_natural_gradient.py, tools/bench_npgw_step.py, tools/fig2_lqr.py, tools/noise_reward_growth.py, tools/lqr_methods.py,
 tools/nes_crosscheck.py, tools/leaderboard_pilot.py, tools/fig4_crawler.py, tools/crawler_optimum.py and
 tools/ars_summary.py at tiny sizes."""
 
@@ -220,3 +220,19 @@ def test_ars_summary_pools_every_trial_of_every_run(tmp_path):
     done = subprocess.run([sys.executable, str(ROOT / "tools" / "ars_summary.py"), str(tmp_path / "missing"),
                            "--description", "x", "--out-json", str(tmp_path / "x.json")], capture_output=True, text=True)
     assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1 and not (tmp_path / "x.json").exists()
+
+
+@pytest.mark.heavy
+def test_bench_npgw_step_tiny_times_each_path_against_the_floor(tmp_path):
+    from npgpe.algorithms import compiled
+
+    out = tmp_path / "step.json"
+    _run("bench_npgw_step.py", "--sizes", "8", "33", "--repeats", "2", "--calls", "2", "--out-json", str(out))
+    rows = json.loads(out.read_text())["rows"]
+    assert [r["n"] for r in rows] == [8, 33] and "compiled" not in rows[0]  # below COMPILED_FROM: numpy only
+    assert ("compiled" in rows[1]) == compiled.available()
+    for row in rows:
+        for path in ("numpy", "compiled"):
+            if path in row:
+                assert row[path]["step_ms"] > 0 and len(row[path]["step_ms_all"]) == 2
+                assert row[path]["step_over_floor"] == pytest.approx(row[path]["step_ms"] / row["floor_ms"])
