@@ -214,6 +214,7 @@ LEARNER_DEFAULTS = {
     "npg-w": {"alpha": 0.1, "init_std": 1.0},
     "npg-w-bounded": {"alpha": 0.1, "init_std": 1.0},  # npg-w's, with the bound
     "npg-w-diag": {"alpha": 0.1, "init_std": 1.0},
+    "npg-w-lowrank": {"alpha": 0.1, "init_std": 1.0},  # npg-w's
     "vpg-w": {"alpha": 1e-3, "init_std": 1.0},
     # fisher_rate κ = 0.01 (beyond the paper): with eq. (3)'s 1/t the Fisher lags the shrinking std and a
     # burst of outsized steps throws a trial off its gait; κ tuned on seed 7 of {0, 1e-3, 1e-2, 3e-2, 0.1},

@@ -229,7 +229,7 @@ import tasks  # noqa: E402  (the registry; tasks/__init__ imports this module af
 SPEC = tasks.register("lqr", tasks.TaskSpec(
     environment=regulate, trials=LQRTrials, controller=("linear", {"n_state": 1, "n_controls": 1}),
     # Step sizes: the sweep described in docs/DESIGN.md ("Online learners") (10 seeds × 20 000 steps from w₀ = 0).
-    learner_defaults={"npg-w": {"alpha": 2e-3}, "npg-w-bounded": {"alpha": 2e-3}, "npg-w-diag": {"alpha": 2e-3}, "vpg-w": {"alpha": 3e-5},
+    learner_defaults={"npg-w": {"alpha": 2e-3}, "npg-w-bounded": {"alpha": 2e-3}, "npg-w-diag": {"alpha": 2e-3}, "npg-w-lowrank": {"alpha": 2e-3}, "vpg-w": {"alpha": 3e-5},
                       "npg-u": {"alpha": 1e-3}, "vpg-u": {"alpha": 3e-5}, "nac-u": {"alpha": 0.05}},
     options={"initial_state": tasks.Option(0.0, _initial_state_option, "s₀ (null: drawn from N(0, 0.5²))"),
              "time_limit": tasks.Option(math.inf, tasks.positive_or_inf("time_limit"),

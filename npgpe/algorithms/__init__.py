@@ -5,7 +5,8 @@
     distributions      μ(w̃|θ): Cholesky and diagonal Gaussians; eq. (5), once
     reward_baselines   b of θ ← θ + α (r − b) z̃: average, optimal, optimal-per-parameter
     gpomdp             the trace and update shared by the online learners (section 2.3)
-    npgpe              NPG(w) = NPGPE (Algorithm 1) and its variants: npg-w-diag, npg-w-bounded, npg-w-episodic, vpg-w
+    npgpe              NPG(w) = NPGPE (Algorithm 1) and its variants: npg-w-diag, npg-w-bounded, npg-w-episodic,
+                       npg-w-lowrank, vpg-w
     control_based      NPG(u) (eq. (3)) and VPG(u)
     nac                NAC(u)
     episodic           ARS, PGPE, SNES, xNES, FD: generations of candidates held H steps each

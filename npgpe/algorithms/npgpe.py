@@ -3,6 +3,7 @@
     npg-w (= npgpe)  w̃ ~ N(w, CᵀC), g = F⁻¹∇log μ by eq. (5)       Algorithm 1
     npg-w-diag       w̃ ~ Π N(w_i, σ_i²), g = (w̃ − w, ½(ξ² − 1)σ)   the O(n) variant of section 3.3
     npg-w-bounded    Algorithm 1 with ‖ΔC‖_F ≤ κ‖C‖_F per update    beyond the paper
+    npg-w-lowrank    w̃ ~ N(w, D² + UUᵀ), U of n × k, g = F⁻¹∇log μ  beyond the paper: O(n k²) per step
     npg-w-episodic   one w̃ held per episode (or H steps), eq. (5)   beyond the paper
                      on its return; optionally antithetic pairs
     vpg-w            w̃ ~ N(w, CᵀC), g = ∇log μ                       the vanilla baseline of section 4
@@ -17,8 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from npgpe.algorithms.base import Hparams, diagonal_positions, number, ordered_dot
-from npgpe.algorithms.distributions import (CholeskyGaussian, DiagonalGaussian, flatten_cholesky,
+from npgpe.algorithms.base import DivergedError, Hparams, diagonal_positions, number, ordered_dot
+from npgpe.algorithms.distributions import (CholeskyGaussian, DiagonalGaussian, LowRankGaussian, flatten_cholesky,
                                             natural_cholesky_gradient, vanilla_cholesky_gradient)
 from npgpe.algorithms.generational import Generational, horizon_field, init_mean_field
 from npgpe.algorithms.gpomdp import GPOMDP, GPOMDPHparams
@@ -139,6 +140,84 @@ class NPGWBounded(NPGW):
 
 
 @dataclass
+class LowRankHparams(GPOMDPHparams):
+    """NPG(w) with a diagonal-plus-low-rank exploration covariance."""
+
+    rank: int = number(2, 1, integer=True, doc="k, the columns of U: Σ = D² + UUᵀ")
+    init_rank_std: float = number(0.1, 0.0, low_open=True,
+                                  doc="ε: U₀ = ε σ₀ Z, Z a fixed standard-normal n × k matrix (U = 0 is singular)")
+    cg_iterations: int = number(32, 1, integer=True, doc="most conjugate-gradient steps of F⁻¹∇ log μ per draw")
+    # λ: undamped (0), D² + UUᵀ's redundant directions (a column of U along an axis duplicates d) take
+    # outsized steps and θ runs away within a few hundred crawler steps; 1e-2 of {1e-3, 1e-2, 1e-1} on the
+    # crawler, seed 7, 4 trials × 20 000 steps (docs/SUITE.md, "Variants for scale")
+    damping: float = number(1e-2, 0.0, doc="λ: (F + λ f̄ I)⁻¹∇ log μ, f̄ the mean of F's diagonal (0: F⁻¹)")
+
+
+#: The seed of the fixed matrix Z in U₀ = ε σ₀ Z: θ₀ is one point for every trial and run, as for every learner.
+LOW_RANK_INIT_SEED = 0
+
+
+class NPGWLowRank(NPGW):
+    """Beyond the paper: Algorithm 1 with μ(w̃|θ) = N(w, Σ), Σ = D² + UUᵀ (``LowRankGaussian``), θ = ⟨w, d, U⟩
+    of dimension n(k + 2). Each step, per trial:
+
+        ξ ~ N(0, I_n), η ~ N(0, I_k),  δ = d ⊙ ξ + Uη,  w̃_t = w + δ        (line 3: O(n k))
+        g_t = (δ, F_{d,U}⁻¹ ∇_{d,U} log μ(w̃_t|θ))                          (line 5: the natural gradient)
+
+    with w's part exact as in eq. (5) and (d, U)'s by conjugate gradients on the exact Fisher (F − its
+    per-coordinate blocks has rank O(k²), so a few dozen O(n k²) products reach rounding); lines 6–7 are
+    Algorithm 1's. It holds k + 2 numbers per controller weight where NPG(w) holds (n + 3)/2.
+    """
+
+    name = "npg-w-lowrank"
+    Hparams = LowRankHparams
+
+    def __init__(self, controller, rngs, hparams):
+        super().__init__(controller, rngs, hparams)
+        self.rank = self.hparams["rank"]
+        self._xi = np.empty((self.n_trials, self.n_params + self.rank))
+
+    def _split(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        n = self.n_params
+        return theta[..., :n], theta[..., n:2 * n], theta[..., 2 * n:].reshape(*theta.shape[:-1], n, self.hparams["rank"])
+
+    def draw(self) -> tuple[np.ndarray, np.ndarray]:
+        n, xi = self.n_params, self._xi
+        for row, rng in zip(xi, self.rngs):
+            rng.standard_normal(out=row)  # (ξ, η) ~ N(0, I_{n+k}), trial k's draws from its own Generator
+        w_tilde, g = np.empty((self.n_trials, n)), np.empty_like(self.theta)
+        for k, (theta, draw) in enumerate(zip(self.theta, xi)):  # trial by trial: its numbers are its own
+            w, d, U = self._split(theta)
+            delta = d * draw[:n] + U @ draw[n:]  # line 3: w̃ − w = Dξ + Uη
+            with np.errstate(over="ignore", invalid="ignore"):
+                try:
+                    x_d, x_U = LowRankGaussian(w, d, U).natural_gradient(delta, self.hparams["cg_iterations"],
+                                                                         self.hparams["damping"])
+                except np.linalg.LinAlgError:  # Σ's Woodbury solve overflowed: θ ran away
+                    x_d = x_U = np.array(np.nan)
+            if not (np.all(np.isfinite(x_d)) and np.all(np.isfinite(x_U))):
+                raise DivergedError(f"{self.name}: the exploration covariance D² + UUᵀ of trial {k} ran away "
+                                    f"(its natural gradient is not finite) at step {int(self.steps[k]) + 1}")
+            w_tilde[k] = w + delta
+            g[k, :n], g[k, n:2 * n], g[k, 2 * n:] = delta, x_d, x_U.ravel()  # line 5
+        return w_tilde, g
+
+    def _initial_theta(self) -> np.ndarray:
+        n, k, h = self.n_params, self.hparams["rank"], self.hparams
+        z = np.random.default_rng(LOW_RANK_INIT_SEED).standard_normal((n, k))
+        return np.concatenate([np.full(n, h["init_mean"]), np.full(n, h["init_std"]),
+                               (h["init_rank_std"] * h["init_std"] * z).ravel()])
+
+    def _diagonal_of_factor(self) -> np.ndarray:
+        return self.n_params + np.arange(self.n_params)
+
+    def exploration_scale(self, theta=None) -> np.ndarray:
+        """√diag Σ = √(d² + Σ_j U_ij²)."""
+        _, d, U = self._split(self.theta if theta is None else np.asarray(theta, dtype=float))
+        return np.sqrt(d * d + np.sum(U * U, axis=-1))
+
+
+@dataclass
 class EpisodicHparams(Hparams):
     """Episodic NPG(w): one draw per episode (beyond the paper)."""
 
@@ -225,4 +304,5 @@ register_learner("npg-w", NPGW, aliases=("npgpe",))
 register_learner("npg-w-diag", NPGWDiagonal)
 register_learner("npg-w-bounded", NPGWBounded)
 register_learner("npg-w-episodic", NPGWEpisodic)
+register_learner("npg-w-lowrank", NPGWLowRank)
 register_learner("vpg-w", VPGW)

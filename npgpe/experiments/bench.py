@@ -50,7 +50,7 @@ HELD_OUT_SEED = 3000
 GREEDY_STEPS = 500
 #: Registered learners that are variants built for one study (docs/VARIANTS.md), not a method a user
 #: would pick instead of NPG(w): left out of ``--methods all`` (name them to include them).
-STUDY_VARIANTS = ("npg-w-bounded", "npg-w-episodic")
+STUDY_VARIANTS = ("npg-w-bounded", "npg-w-episodic", "npg-w-lowrank")
 #: The method whose probability of improvement over each other method is reported.
 REFERENCE_METHOD = "npg-w"
 SCORES = ("final", "greedy")

@@ -13,7 +13,7 @@ from tasks import lqr
 from npgpe.training import controller_for
 import tasks
 
-NAMES = ["npg-w", "npg-w-bounded", "npg-w-diag", "vpg-w", "npg-u", "vpg-u", "nac-u"]
+NAMES = ["npg-w", "npg-w-bounded", "npg-w-diag", "npg-w-lowrank", "vpg-w", "npg-u", "vpg-u", "nac-u"]
 W_STAR = lqr.riccati_gain(0.9)
 
 
@@ -84,7 +84,7 @@ def test_status_shapes(name):
     status = {"theta": learner.theta, "mean_params": learner.mean_params,
               "exploration_scale": learner.exploration_scale(), "baseline": learner.baseline}
     m, n = controller.n_controls, controller.n_params
-    d = {"npg-w": n * (n + 3) // 2, "npg-w-bounded": n * (n + 3) // 2, "vpg-w": n * (n + 3) // 2, "npg-w-diag": 2 * n}.get(name, n + m * (m + 1) // 2)
+    d = {"npg-w": n * (n + 3) // 2, "npg-w-bounded": n * (n + 3) // 2, "vpg-w": n * (n + 3) // 2, "npg-w-diag": 2 * n, "npg-w-lowrank": 4 * n}.get(name, n + m * (m + 1) // 2)
     assert status["theta"].shape == (3, d)
     assert status["mean_params"].shape == (3, n) and np.array_equal(learner.mean_params, status["mean_params"])
     assert status["exploration_scale"].shape == (3, m if name.endswith("-u") else n)
