@@ -458,7 +458,7 @@ class LowRankGaussian:
         return X - self.U @ (V @ omega @ V.T)
 
     def _blocks(self) -> np.ndarray:
-        """F's (k + 1) × (k + 1) block of each coordinate, (n, k+1, k+1)."""
+        """F's (k + 1) × (k + 1) block of each coordinate, (n, k+1, k+1) (the reference for ``_blocks_inverse``)."""
         n, k = self.U.shape
         blocks = np.empty((n, k + 1, k + 1))
         ds = self.d * self.s
@@ -466,6 +466,37 @@ class LowRankGaussian:
         blocks[:, 0, 1:] = blocks[:, 1:, 0] = 2.0 * ds[:, None] * self.Q
         blocks[:, 1:, 1:] = self.Q[:, :, None] * self.Q[:, None, :] + self.s[:, None, None] * self.H
         return blocks
+
+    def _blocks_inverse(self, ridge: float) -> np.ndarray:
+        """(B_i + ρ_i I)⁻¹ for every coordinate i, (n, k+1, k+1), ρ_i = ridge + 10⁻⁸ tr B_i (which keeps a
+        block invertible where k ≥ n makes it singular), in closed form with no per-block LAPACK call:
+        B_i = [[a_i, b_iᵀ], [b_i, E_i]] with a_i = 2d_i²s_i², b_i = 2d_i s_i Q_i and E_i = s_i H + Q_iQ_iᵀ;
+        with H = VΛVᵀ, (E_i + ρ_i I)⁻¹ = V (Δ_i + q_iq_iᵀ)⁻¹ Vᵀ, Δ_i = s_iΛ + ρ_i, q_i = VᵀQ_i, by
+        Sherman–Morrison; then the block by its Schur complement σ_i = a_i + ρ_i − b_iᵀ(E_i + ρ_i I)⁻¹b_i.
+        Where k ≥ n (blocks singular but for ρ, where the closed form cancels badly) numpy inverts them."""
+        n, k = self.U.shape
+        if k >= n:
+            blocks = self._blocks()
+            rho = ridge + 1e-8 * np.trace(blocks, axis1=1, axis2=2)
+            return np.linalg.inv(blocks + rho[:, None, None] * np.eye(k + 1))
+        lam, V = np.linalg.eigh(self.H)
+        ds = self.d * self.s
+        a = 2.0 * ds * ds
+        trace = a + np.sum(self.Q * self.Q, axis=1) + self.s * float(np.sum(lam))
+        rho = ridge + 1e-8 * trace
+        q = self.Q @ V
+        delta = self.s[:, None] * lam + rho[:, None]
+        u = q / delta
+        e_inv = np.einsum("ab,nb,cb->nac", V, 1.0 / delta, V)  # V Δ⁻¹ Vᵀ
+        vu = u @ V.T
+        e_inv -= (vu[:, :, None] * vu[:, None, :]) / (1.0 + np.sum(q * u, axis=1))[:, None, None]
+        e_b = np.einsum("nab,nb->na", e_inv, 2.0 * ds[:, None] * self.Q)  # (E_i + ρ_i)⁻¹ b_i
+        sigma = a + rho - np.sum(2.0 * ds[:, None] * self.Q * e_b, axis=1)
+        inverse = np.empty((n, k + 1, k + 1))
+        inverse[:, 0, 0] = 1.0 / sigma
+        inverse[:, 0, 1:] = inverse[:, 1:, 0] = -e_b / sigma[:, None]
+        inverse[:, 1:, 1:] = e_inv + e_b[:, :, None] * e_b[:, None, :] / sigma[:, None, None]
+        return inverse
 
     def natural_gradient(self, delta: np.ndarray, iterations: int, damping: float = 0.0, tolerance: float = 1e-10
                          ) -> tuple[np.ndarray, np.ndarray]:
@@ -475,12 +506,13 @@ class LowRankGaussian:
         n, k = self.U.shape
         _, g_d, g_U = self.score(delta)
         b = np.concatenate([g_d[:, None], g_U], axis=1)  # row i: (∇_{d_i}, ∇_{U_i}), the blocks' layout
-        blocks = self._blocks()
-        traces = np.trace(blocks, axis1=1, axis2=2)
-        ridge = damping * float(np.mean(traces)) / (k + 1)  # λ f̄
-        # a block is singular only when k ≥ n; 1e-12 of its trace keeps its inverse finite then
-        blocks += (ridge + 1e-12 * traces)[:, None, None] * np.eye(k + 1)
-        inverse = np.linalg.inv(blocks)
+        if not np.all(np.isfinite(b)):  # Σ overflowed (θ ran away): say so, not a zero step
+            return np.full(n, np.nan), np.full((n, k), np.nan)
+        # f̄ = tr F / (n(k + 1)), tr F = Σ_i tr B_i = Σ_i (2d_i²s_i² + |Q_i|² + s_i tr H)
+        ds = self.d * self.s
+        trace = float(np.sum(2.0 * ds * ds) + np.sum(self.Q * self.Q) + np.sum(self.s) * np.trace(self.H))
+        ridge = damping * trace / (n * (k + 1))  # λ f̄
+        inverse = self._blocks_inverse(ridge)
         x = np.zeros_like(b)
         r = b.copy()
         project = not ridge  # F + λf̄I (λ > 0) is positive definite: no null space to keep off

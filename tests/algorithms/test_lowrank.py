@@ -103,16 +103,47 @@ def test_learner_draws_have_the_covariance_it_holds_and_its_layout():
     assert np.allclose(g[0, :n], learner._xi[0, :n] * d + U @ learner._xi[0, n:])  # w's part: δ
 
 
-def test_undamped_runaway_is_a_diverged_error_naming_the_learner_and_trial():
-    """λ = 0 on the crawler's centimetre rewards: θ runs away (why the default damps); the run stops with
-    DivergedError, not a LinAlgError from deep inside the solve."""
+def test_damping_keeps_the_crawlers_exploration_from_running_away():
+    """On the real crawler (600 steps, seed 7): undamped (λ = 0), the redundant directions of D² + UUᵀ take
+    outsized steps and the exploration std runs off by two orders of magnitude (why the default damps);
+    with the default λ it stays near σ₀ = 1."""
+    from npgpe.training.api import train
+
+    def largest_std(damping):
+        result = train({"task": "crawler", "learner": "npg-w-lowrank", "steps": 600, "trials": 1, "seed": 7,
+                        "workers": 1, "window": 100, "hparams": {"damping": damping}})
+        return float(np.max(result["curves"]["scale_path"]))
+
+    assert largest_std(0.0) > 100.0
+    assert largest_std(1e-2) < 5.0
+
+
+def test_a_runaway_covariance_is_a_diverged_error_naming_the_learner_and_trial():
     from npgpe.algorithms import DivergedError
 
     controller = controller_for("crawler")
-    learner = make_learner("npg-w-lowrank", controller, [np.random.default_rng(0)], damping=0.0, alpha=1.0,
+    learner = make_learner("npg-w-lowrank", controller, [np.random.default_rng(0), np.random.default_rng(1)],
                            task_defaults=tasks.get("crawler").learner_defaults)
-    rng = np.random.default_rng(1)
-    with pytest.raises(DivergedError, match=r"npg-w-lowrank: .* trial 0 "):
-        for _ in range(20000):
-            learner.ask()
-            learner.tell(np.array([rng.normal()]))
+    n = controller.n_params
+    learner.theta[1, 2 * n:] = 1e300  # UUᵀ overflows in trial 1
+    with pytest.raises(DivergedError, match=r"npg-w-lowrank: .*trial 1 .*not finite"):
+        learner.ask()
+
+
+@pytest.mark.parametrize("n, k, ridge", [(9, 3, 0.0), (9, 3, 0.2), (4, 1, 0.0), (1, 2, 0.0)])
+def test_closed_form_block_inverse_equals_lapack(n, k, ridge):
+    """The preconditioner's closed form (eigenbasis of H, Sherman–Morrison, Schur complement) against
+    numpy's inverse of each block with the same ridge; n = 1 < k = 2 makes the blocks singular but for
+    the 10⁻⁸ ridge, so there the check is that it inverts the ridged block (to its condition number)."""
+    w, d, U, _ = _point(n, k, seed=n * k)
+    mu = LowRankGaussian(w, d, U)
+    blocks = mu._blocks()
+    rho = ridge + 1e-8 * np.trace(blocks, axis1=1, axis2=2)
+    expected = np.linalg.inv(blocks + rho[:, None, None] * np.eye(k + 1))
+    got = mu._blocks_inverse(ridge)
+    if n <= k:
+        assert np.all(np.isfinite(got))
+        assert np.allclose((blocks + rho[:, None, None] * np.eye(k + 1)) @ got, np.eye(k + 1), atol=1e-3)
+        return
+    scale = np.abs(expected).max(axis=(1, 2))[:, None, None]
+    assert np.allclose(got / scale, expected / scale, atol=1e-8)
