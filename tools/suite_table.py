@@ -65,7 +65,10 @@ def kept_rows(table: Path) -> list[dict]:
     return [{**r, "kept_from": r.get("kept_from", str(table))} for r in rows]
 
 
-def markdown(rows: list[dict]) -> str:
+def markdown(rows: list[dict], digits: int | None = None) -> str:
+    """The tables; ``digits`` decimals for every return (default: 1 for the means, 0 per trial, the
+    suite's scale; the crawler's m/step needs 4)."""
+    mean_digits, trial_digits = (1, 0) if digits is None else (digits, digits)
     lines = []
     for task in sorted({r["task"] for r in rows}):
         mine = sorted((r for r in rows if r["task"] == task), key=lambda r: -np.nan_to_num(r["greedy_return"]["mean"],
@@ -78,9 +81,10 @@ def markdown(rows: list[dict]) -> str:
                 why = " ".join(str(r.get("stop_reason") or "not finite").split())
                 lines.append(f"| {label(r)} | {r['trials']} × {r['steps']:,} | diverged ({why}) | | | | |")
                 continue
-            lines.append(f"| {label(r)} | {r['trials']} × {r['steps']:,} | {g['mean']:.1f} ± {g['se']:.1f} | "
-                         + ", ".join(f"{x:.0f}" for x in r["greedy_return_per_trial"])
-                         + f" | {f['mean']:.1f} ± {f['se']:.1f} | {r['wall_seconds']:.0f} s, "
+            m, t = mean_digits, trial_digits
+            lines.append(f"| {label(r)} | {r['trials']} × {r['steps']:,} | {g['mean']:.{m}f} ± {g['se']:.{m}f} | "
+                         + ", ".join(f"{x:.{t}f}" for x in r["greedy_return_per_trial"])
+                         + f" | {f['mean']:.{m}f} ± {f['se']:.{m}f} | {r['wall_seconds']:.0f} s, "
                          f"{r['trial_steps_per_second']:,.0f} | {_cpu(r)} |")
         lines.append("")
     return "\n".join(lines)
@@ -96,8 +100,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("runs", nargs="+", type=Path, metavar="RUN_DIR")
     parser.add_argument("--out-json", type=Path, required=True)
     parser.add_argument("--keep", type=Path, metavar="TABLE", help="an earlier table whose other rows are kept")
+    parser.add_argument("--digits", type=int, default=None, help="decimals of every return in the markdown "
+                        "(default: 1 for means, 0 per trial)")
     try:
         args = parser.parse_args(argv)
+        if args.digits is not None and not 0 <= args.digits <= 12:
+            raise ValueError(f"--digits must be between 0 and 12, got {args.digits}")
         finished = [p for p in args.runs if (p / "result.json").is_file()]
         kept = kept_rows(args.keep) if args.keep is not None else []
         if not finished and not kept:
@@ -113,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as error:
         print(f"error: cannot write {args.out_json}: {error.strerror or error}", file=sys.stderr)
         return 2
-    print(markdown(rows))
+    print(markdown(rows, args.digits))
     return 0
 
 

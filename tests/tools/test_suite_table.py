@@ -34,6 +34,12 @@ def test_a_row_holds_the_runs_greedy_and_training_returns(tmp_path):
     assert f"| ars | 2 × 3,000 | {statistics.fmean(g):.1f} ± " in done.stdout
     assert row["cpu_seconds_per_trial_step"] == result["train_cpu_seconds"] / (3000 * 2)
     assert f"| {result['cpu_seconds_per_trial_step'] * 1e3:.3g} |" in done.stdout
+    finer = _tool(run, "--out-json", tmp_path / "t4.json", "--digits", 4)  # the crawler's m/step scale
+    assert finer.returncode == 0 and f"| {statistics.fmean(g):.4f} ± " in finer.stdout
+    assert ", ".join(f"{x:.4f}" for x in g) in finer.stdout
+    bad = _tool(run, "--out-json", tmp_path / "t5.json", "--digits", -1)
+    assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "--digits" in bad.stderr
+    assert not (tmp_path / "t5.json").exists()
 
 
 def test_no_finished_run_is_one_line_and_exit_2(tmp_path):

@@ -18,10 +18,12 @@ LADDER = json.loads((RESULTS / "cost_ladder.json").read_text())["rows"]
 #: The GPOMDP learners measured again side by side, the numpy path and the compiled kernels.
 NUMPY, COMPILED = (json.loads((RESULTS / f"cost_ladder_gpomdp_{v}.json").read_text())["rows"]
                    for v in ("numpy", "compiled"))
+#: npg-w-lowrank, timed beside npg-w (whose rows here come after the earlier ones, so they do not count).
+LOWRANK = json.loads((RESULTS / "cost_ladder_lowrank.json").read_text())["rows"]
 
 
 def test_the_model_is_the_ladders_k1_rows():
-    assert cost_model._model() == json.loads(json.dumps(cost_model.model_from_ladder(LADDER + NUMPY + COMPILED)))
+    assert cost_model._model() == json.loads(json.dumps(cost_model.model_from_ladder(LADDER + NUMPY + COMPILED + LOWRANK)))
     assert all(r["compiled"] for r in COMPILED if r.get("learner")) and not any(r["compiled"] for r in NUMPY
                                                                                if r.get("learner"))
 
@@ -86,7 +88,7 @@ def test_leaving_ant_out_the_line_through_its_neighbours_predicts_it():
                 overshoots.add((path, learner))
             assert abs(math.log(memory / ant[0]["bytes_per_trial"])) < math.log(2), learner
             checked += 1
-    assert checked == 18 and overshoots <= {("numpy", "npg-w-episodic"), ("compiled", "npg-w-episodic"),
+    assert checked == 19 and overshoots <= {("numpy", "npg-w-episodic"), ("compiled", "npg-w-episodic"),
                                             ("compiled", "npg-w")}, overshoots
 
 
