@@ -39,7 +39,19 @@ def row(path: Path) -> dict:
             "trial_steps_per_second": result["trial_steps_per_second"],
             # the compute axis: CPU seconds per agent step of one trial, learner and physics (runs before
             # this was measured: None)
-            "cpu_seconds_per_trial_step": result.get("cpu_seconds_per_trial_step")}
+            "cpu_seconds_per_trial_step": result.get("cpu_seconds_per_trial_step"),
+            "exploration_std": exploration_std(run.curves)}
+
+
+def exploration_std(curves) -> dict | None:
+    """The exploration std along the run (the learner's ``exploration_scale`` per window, curves.npz's
+    scale_path (K, windows, ·)): the median over trials and coordinates in the first and the last window,
+    and the largest in the last; None where the run has none."""
+    scale = np.asarray(curves.get("scale_path", []), dtype=float) if curves is not None else np.empty(0)
+    if scale.ndim != 3 or scale.shape[1] == 0:
+        return None
+    return {"first_window_median": float(np.median(scale[:, 0])), "last_window_median": float(np.median(scale[:, -1])),
+            "last_window_largest": float(np.max(scale[:, -1]))}
 
 
 def label(r: dict) -> str:
@@ -74,20 +86,28 @@ def markdown(rows: list[dict], digits: int | None = None) -> str:
         mine = sorted((r for r in rows if r["task"] == task), key=lambda r: -np.nan_to_num(r["greedy_return"]["mean"],
                                                                                            nan=-np.inf))
         lines += [f"{task}:", "", "| learner | trials × steps | greedy return, mean ± s.e. | per trial | "
-                  "final training return | wall, trial-steps/s | CPU ms per agent step |", "|---|---|---|---|---|---|---|"]
+                  "final training return | exploration std: median first → last window (largest) | wall, trial-steps/s | "
+                  "CPU ms per agent step |", "|---|---|---|---|---|---|---|---|"]
         for r in mine:
             g, f = r["greedy_return"], r["final_training_return"]
             if r["diverged"]:
                 why = " ".join(str(r.get("stop_reason") or "not finite").split())
-                lines.append(f"| {label(r)} | {r['trials']} × {r['steps']:,} | diverged ({why}) | | | | |")
+                lines.append(f"| {label(r)} | {r['trials']} × {r['steps']:,} | diverged ({why}) | | | | | |")
                 continue
             m, t = mean_digits, trial_digits
             lines.append(f"| {label(r)} | {r['trials']} × {r['steps']:,} | {g['mean']:.{m}f} ± {g['se']:.{m}f} | "
                          + ", ".join(f"{x:.{t}f}" for x in r["greedy_return_per_trial"])
-                         + f" | {f['mean']:.{m}f} ± {f['se']:.{m}f} | {r['wall_seconds']:.0f} s, "
+                         + f" | {f['mean']:.{m}f} ± {f['se']:.{m}f} | {_std(r)} | {r['wall_seconds']:.0f} s, "
                          f"{r['trial_steps_per_second']:,.0f} | {_cpu(r)} |")
         lines.append("")
     return "\n".join(lines)
+
+
+def _std(r: dict) -> str:
+    e = r.get("exploration_std")
+    if not e:
+        return "–"
+    return f"{e['first_window_median']:.3g} → {e['last_window_median']:.3g} ({e['last_window_largest']:.3g})"
 
 
 def _cpu(r: dict) -> str:

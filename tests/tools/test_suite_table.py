@@ -34,6 +34,11 @@ def test_a_row_holds_the_runs_greedy_and_training_returns(tmp_path):
     assert f"| ars | 2 × 3,000 | {statistics.fmean(g):.1f} ± " in done.stdout
     assert row["cpu_seconds_per_trial_step"] == result["train_cpu_seconds"] / (3000 * 2)
     assert f"| {result['cpu_seconds_per_trial_step'] * 1e3:.3g} |" in done.stdout
+    import numpy as np
+    scale = np.load(run / "curves.npz")["scale_path"]  # (K, windows, ·): the exploration std along the run
+    assert row["exploration_std"] == {"first_window_median": float(np.median(scale[:, 0])),
+                                      "last_window_median": float(np.median(scale[:, -1])),
+                                      "last_window_largest": float(scale[:, -1].max())}
     finer = _tool(run, "--out-json", tmp_path / "t4.json", "--digits", 4)  # the crawler's m/step scale
     assert finer.returncode == 0 and f"| {statistics.fmean(g):.4f} ± " in finer.stdout
     assert ", ".join(f"{x:.4f}" for x in g) in finer.stdout
