@@ -400,7 +400,13 @@ class LowRankGaussian:
     gradients from x = 0 preconditioned by Π B⁻¹ Π (``natural_gradient``): Π the orthogonal projection
     off N, B F's exact (k + 1) × (k + 1) block of each coordinate i (d_i and row i of U),
         [[2 d_i² s_i², 2 d_i s_i Q_i], [2 d_i s_i Q_iᵀ, Q_iᵀQ_i + s_i H]],  H = UᵀQ.
-    F − B has rank O(k²), so the iteration converges in O(k²) steps whatever n (docs/SUITE.md).
+    F is B_P + L with B_P block-diagonal (the P = D⁻² terms of each block) and L of rank O(k²); B differs
+    from B_P by L's block diagonal, so B⁻¹F is not I + low rank, but its spectrum does not spread with n:
+    measured, about 8–16 products reach 10⁻⁹ for k = 2 from n = 10 to 5 916. Near-singular directions (a column
+    of U nearly along an axis duplicates d: F's smallest eigenvalue there ~ε⁴ of its largest for a
+    column ε off the axis) make the exact natural gradient outsized, which is why the learner damps.
+    Where d sits at a small floor (p ≈ 10⁶), s and Fx subtract terms of order p²: relative errors of
+    ~10⁻⁷ in their d-parts, below the damped solve's tolerance but not the undamped one's.
     """
 
     def __init__(self, mean, d, U):
@@ -506,7 +512,8 @@ class LowRankGaussian:
         n, k = self.U.shape
         _, g_d, g_U = self.score(delta)
         b = np.concatenate([g_d[:, None], g_U], axis=1)  # row i: (∇_{d_i}, ∇_{U_i}), the blocks' layout
-        if not np.all(np.isfinite(b)):  # Σ overflowed (θ ran away): say so, not a zero step
+        if not (np.all(np.isfinite(b)) and np.all(np.isfinite(self.d * self.d)) and np.all(np.isfinite(self.H))):
+            # Σ overflowed (θ ran away; d² = inf makes p = 0 and the score a finite 0): say so, not a zero step
             return np.full(n, np.nan), np.full((n, k), np.nan)
         # f̄ = tr F / (n(k + 1)), tr F = Σ_i tr B_i = Σ_i (2d_i²s_i² + |Q_i|² + s_i tr H)
         ds = self.d * self.s

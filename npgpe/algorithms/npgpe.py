@@ -146,7 +146,8 @@ class LowRankHparams(GPOMDPHparams):
     rank: int = number(2, 1, integer=True, doc="k, the columns of U: Σ = D² + UUᵀ")
     init_rank_std: float = number(0.1, 0.0, low_open=True,
                                   doc="ε: U₀ = ε σ₀ Z, Z a fixed standard-normal n × k matrix (U = 0 is singular)")
-    cg_iterations: int = number(32, 1, integer=True, doc="most conjugate-gradient steps of F⁻¹∇ log μ per draw")
+    cg_iterations: int = number(64, 1, integer=True, doc="most conjugate-gradient steps of F⁻¹∇ log μ per draw "
+                                                         "(10⁻⁹ takes about 8–16 for k = 2, up to 64 for k = 5)")
     # λ: undamped (0), D² + UUᵀ's redundant directions (a column of U along an axis duplicates d) take
     # outsized steps and θ runs away within a few hundred crawler steps; 1e-2 of {1e-3, 1e-2, 1e-1} on the
     # crawler, seed 7, 4 trials × 20 000 steps (docs/SUITE.md, "Variants for scale")
@@ -164,8 +165,8 @@ class NPGWLowRank(NPGW):
         ξ ~ N(0, I_n), η ~ N(0, I_k),  δ = d ⊙ ξ + Uη,  w̃_t = w + δ        (line 3: O(n k))
         g_t = (δ, F_{d,U}⁻¹ ∇_{d,U} log μ(w̃_t|θ))                          (line 5: the natural gradient)
 
-    with w's part exact as in eq. (5) and (d, U)'s by conjugate gradients on the exact Fisher (F − its
-    per-coordinate blocks has rank O(k²), so a few dozen O(n k²) products reach rounding); lines 6–7 are
+    with w's part exact as in eq. (5) and (d, U)'s by conjugate gradients on the exact Fisher, damped
+    (about 8 to 16 O(n k²) products reach rounding for k = 2, whatever n); lines 6–7 are
     Algorithm 1's. It holds k + 2 numbers per controller weight where NPG(w) holds (n + 3)/2.
     """
 
@@ -189,7 +190,7 @@ class NPGWLowRank(NPGW):
         for k, (theta, draw) in enumerate(zip(self.theta, xi)):  # trial by trial: its numbers are its own
             w, d, U = self._split(theta)
             delta = d * draw[:n] + U @ draw[n:]  # line 3: w̃ − w = Dξ + Uη
-            with np.errstate(over="ignore", invalid="ignore"):
+            with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
                 try:
                     x_d, x_U = LowRankGaussian(w, d, U).natural_gradient(delta, self.hparams["cg_iterations"],
                                                                          self.hparams["damping"])

@@ -52,6 +52,10 @@ def test_score_and_fisher_match_dense_computations(n, k):
     x = rng.normal(size=theta.size)
     f_d, f_U = mu.fisher_times(x[:n], x[n:].reshape(n, k))
     assert np.allclose(np.concatenate([f_d, f_U.ravel()]), fisher @ x, rtol=1e-8, atol=1e-9)
+    # the preconditioner's blocks: F's entries among d_i and row i of U (θ's order: d, then U row by row)
+    for i in range(n):
+        rows = [i, *(n + i * k + a for a in range(k))]
+        assert np.allclose(mu._blocks()[i], fisher[np.ix_(rows, rows)], rtol=1e-8, atol=1e-10)
 
 
 @pytest.mark.parametrize("n, k, scale", [(7, 3, 0.7), (12, 2, 3.0), (6, 1, 0.1)])
@@ -147,3 +151,37 @@ def test_closed_form_block_inverse_equals_lapack(n, k, ridge):
         return
     scale = np.abs(expected).max(axis=(1, 2))[:, None, None]
     assert np.allclose(got / scale, expected / scale, atol=1e-8)
+
+
+@pytest.mark.parametrize("case", ["floor", "axis"])
+def test_hard_points_solve_to_the_damped_systems_solution_within_the_default_iterations(case):
+    """d at the learners' floor 10⁻³ in one coordinate, or a column of U along an axis (d and U then nearly
+    duplicate each other): the default iteration cap and damping still solve (F + λ f̄ I) x = ∇."""
+    n, k, damping = 12, 2, 1e-2
+    w, d, U, rng = _point(n, k, seed=21)
+    if case == "floor":
+        d[3] = 1e-3
+    else:
+        U[:, 0] = 0.0
+        U[5, 0] = 1.3
+    mu = LowRankGaussian(w, d, U)
+    _, _, _, fisher = _dense(n, k, d, U)
+    delta = d * rng.normal(size=n) + U @ rng.normal(size=k)
+    _, g_d, g_U = mu.score(delta)
+    g = np.concatenate([g_d, g_U.ravel()])
+    iterations = make_learner("npg-w-lowrank", controller_for("crawler"), [rng]).hparams["cg_iterations"]
+    x_d, x_U = mu.natural_gradient(delta, iterations=iterations, damping=damping)
+    matrix = fisher + damping * np.mean(np.diag(fisher)) * np.eye(len(g))
+    assert np.allclose(matrix @ np.concatenate([x_d, x_U.ravel()]), g, rtol=1e-5, atol=1e-6 * np.abs(g).max())
+
+
+def test_an_overflowing_diagonal_is_a_diverged_error_too():
+    """d² = inf makes D⁻² = 0 and the score a finite 0: still a runaway, not a zero step."""
+    from npgpe.algorithms import DivergedError
+
+    controller = controller_for("crawler")
+    learner = make_learner("npg-w-lowrank", controller, [np.random.default_rng(0)],
+                           task_defaults=tasks.get("crawler").learner_defaults)
+    learner.theta[0, controller.n_params] = 1e160
+    with pytest.raises(DivergedError, match="npg-w-lowrank: .*trial 0"):
+        learner.ask()
