@@ -99,9 +99,16 @@ def test_learner_draws_have_the_covariance_it_holds_and_its_layout():
     theta = learner.theta[0].copy()
     w, d, U = theta[:n], theta[n:2 * n], theta[2 * n:].reshape(n, k)
     assert np.all(d == learner.hparams["init_std"]) and np.all(U != 0)
-    draws = np.array([learner.draw()[0][0] for _ in range(20000)])
+    first = learner.draw()[0][0]
+    xi = np.random.default_rng(0).standard_normal(n + k)  # the trial's generator: ξ (n), then η (k)
+    assert np.allclose(first, w + d * xi[:n] + U @ xi[n:], rtol=0, atol=1e-14)
+    U = U / learner.hparams["init_rank_std"]  # correlations the sample covariance can see (UUᵀ entries ~ 1)
+    learner.theta[0, 2 * n:] = U.ravel()
+    draws = np.array([learner.draw()[0][0] for _ in range(3000)])  # each draw solves F⁻¹∇ too: few
     cov = np.diag(d ** 2) + U @ U.T
-    assert np.abs(np.cov(draws.T) - cov).max() < 0.05 and np.abs(draws.mean(0) - w).max() < 0.03
+    std = np.sqrt(np.diag(cov))
+    assert np.abs((np.cov(draws.T) - cov) / np.outer(std, std)).max() < 0.1  # s.e. about 0.026 here
+    assert np.abs((draws.mean(0) - w) / std).max() < 0.1 and np.abs(U @ U.T / np.outer(std, std)).max() > 0.4
     assert np.allclose(learner.exploration_scale()[0], np.sqrt(np.diag(cov)))
     _, g = learner.draw()
     assert np.allclose(g[0, :n], learner._xi[0, :n] * d + U @ learner._xi[0, n:])  # w's part: δ
