@@ -3,6 +3,7 @@
     base               Hparams, the Learner protocol, the K-trial base class
     registry           register_learner, make_learner, default_hparams (no task knowledge)
     distributions      μ(w̃|θ): Cholesky and diagonal Gaussians; eq. (5), once
+    lowrank            μ(w̃|θ) = N(w, D² + UUᵀ) and its natural gradient by conjugate gradients (npg-w-lowrank)
     reward_baselines   b of θ ← θ + α (r − b) z̃: average, optimal, optimal-per-parameter
     gpomdp             the trace and update shared by the online learners (section 2.3)
     npgpe              NPG(w) = NPGPE (Algorithm 1) and its variants: npg-w-diag, npg-w-bounded, npg-w-episodic,

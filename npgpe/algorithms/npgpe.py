@@ -19,10 +19,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from npgpe.algorithms.base import DivergedError, Hparams, diagonal_positions, number, ordered_dot
-from npgpe.algorithms.distributions import (CholeskyGaussian, DiagonalGaussian, LowRankGaussian, flatten_cholesky,
+from npgpe.algorithms.distributions import (CholeskyGaussian, DiagonalGaussian, flatten_cholesky,
                                             natural_cholesky_gradient, vanilla_cholesky_gradient)
 from npgpe.algorithms.generational import Generational, horizon_field, init_mean_field
 from npgpe.algorithms.gpomdp import GPOMDP, GPOMDPHparams
+from npgpe.algorithms.lowrank import LowRankGaussian
 from npgpe.algorithms.registry import register_learner
 
 
@@ -175,8 +176,7 @@ class NPGWLowRank(NPGW):
 
     def __init__(self, controller, rngs, hparams):
         super().__init__(controller, rngs, hparams)
-        self.rank = self.hparams["rank"]
-        self._xi = np.empty((self.n_trials, self.n_params + self.rank))
+        self._xi = np.empty((self.n_trials, self.n_params + self.hparams["rank"]))  # (ξ, η) of each trial
 
     def _split(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         n = self.n_params

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from npgpe.algorithms import make_learner
-from npgpe.algorithms.distributions import LowRankGaussian
+from npgpe.algorithms.lowrank import LowRankGaussian
 from npgpe.training import controller_for
 import tasks
 
