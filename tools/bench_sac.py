@@ -8,6 +8,16 @@ step, learning from step 100); the rate is the agent steps per second over the s
 the per-repeat ratios SBX / SB3. Needs ``pip install stable-baselines3 sbx-rl`` (and torch).
 
     python tools/bench_sac.py --task crawler --steps 1500 --warmup 500 --repeats 3 --out-json docs/results/bench_sac_crawler.json
+
+``--agree`` checks instead that the two learn alike, so that the faster may stand in for the other: ``--runs``
+runs of each, ``--steps`` agent steps at one learning rate, under the leaderboard's protocol
+(tools/sb3_baselines.py ``bench_run``: run k seeded from the k-th child of the tuning seed's
+SeedSequence, final and greedy average reward), alternating SB3, SBX, SB3, ... in their own processes.
+Each finished run is written at once, and a rerun with the same settings skips it. The summary gives each
+implementation's mean ± standard error, Welch's t of their difference (final and greedy), and the
+median rate of the whole runs (agent steps per second of training, learning included).
+
+    python tools/bench_sac.py --agree --task crawler --runs 5 --steps 20000 --learning-rate 3e-4 --out-json docs/results/sac_agreement_crawler.json
 """
 
 from __future__ import annotations
@@ -66,15 +76,88 @@ def one_run(implementation: str, task: str, steps: int, warmup: int, seed: int) 
             "steps_per_second": (len(timed) - 1) / (timed[-1] - timed[0])}
 
 
-def _child(implementation: str, task: str, steps: int, warmup: int, seed: int) -> dict:
+def agree_run(implementation: str, task: str, k: int, runs: int, steps: int, learning_rate: float) -> dict:
+    """Run k of ``runs`` of SAC in ``implementation``, the leaderboard's protocol on the tuning seed."""
+    import sb3_baselines
+    from npgpe.experiments import bench
+
+    run = sb3_baselines.bench_run(task, "sac", k, runs, steps, {"learning_rate": learning_rate}, 1,
+                                  bench.TUNING_SEED, implementation)
+    return {"k": k, "runs": runs, "steps": steps, "learning_rate": learning_rate, "task": task,
+            "seed_root": bench.TUNING_SEED, **{key: run[key] for key in ("implementation", "final", "greedy",
+                                                                         "sb3_seed", "train_seconds")},
+            "steps_per_second": steps / run["train_seconds"]}
+
+
+def _python(call: str) -> dict:
+    """``call`` (an expression of this module) in a fresh process with one thread for every library."""
     env = {**os.environ, "XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1",
            "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     code = (f"import json, sys; sys.path.insert(0, {str(ROOT / 'tools')!r}); import bench_sac; "
-            f"print(json.dumps(bench_sac.one_run({implementation!r}, {task!r}, {steps}, {warmup}, {seed})))")
-    done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True)
+            f"print(json.dumps(bench_sac.{call}))")
+    return subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True)
+
+
+def _child(implementation: str, task: str, steps: int, warmup: int, seed: int) -> dict:
+    done = _python(f"one_run({implementation!r}, {task!r}, {steps}, {warmup}, {seed})")
     if done.returncode != 0:
         raise RuntimeError(f"{implementation}: {done.stderr.strip().splitlines()[-1] if done.stderr.strip() else 'failed'}")
     return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def _agree_child(implementation: str, task: str, k: int, runs: int, steps: int, learning_rate: float) -> dict:
+    done = _python(f"agree_run({implementation!r}, {task!r}, {k}, {runs}, {steps}, {learning_rate!r})")
+    if done.returncode != 0:
+        raise RuntimeError(f"{implementation}: {done.stderr.strip().splitlines()[-1] if done.stderr.strip() else 'failed'}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def welch_t(a: list[float], b: list[float]) -> float:
+    """Welch's t of mean(b) − mean(a)."""
+    return (statistics.mean(b) - statistics.mean(a)) / (statistics.variance(a) / len(a)
+                                                         + statistics.variance(b) / len(b)) ** 0.5
+
+
+def agreement_summary(runs: list[dict]) -> dict:
+    """Each implementation's mean ± standard error of final and greedy, Welch's t of SBX − SB3, median rates."""
+    by = {i: [r for r in runs if r["implementation"] == i] for i in IMPLEMENTATIONS}
+    summary = {}
+    for key in ("final", "greedy"):
+        values = {i: [r[key] for r in rows] for i, rows in by.items()}
+        summary[key] = {i: {"mean": statistics.mean(v), "se": statistics.stdev(v) / len(v) ** 0.5}
+                        for i, v in values.items()}
+        summary[key]["welch_t_sbx_minus_sb3"] = welch_t(values["sb3"], values["sbx"])
+    rates = {i: statistics.median(r["steps_per_second"] for r in rows) for i, rows in by.items()}
+    summary["median_steps_per_second"] = {**rates, "sbx_over_sb3": rates["sbx"] / rates["sb3"]}
+    return summary
+
+
+def agree(args) -> int:
+    """The --agree check, resumable from --out-json (see the module docstring)."""
+    settings = {"task": args.task, "runs": args.runs, "steps": args.steps, "learning_rate": args.learning_rate}
+    done = []
+    if args.out_json.exists():
+        try:
+            stored = json.loads(args.out_json.read_text())
+        except ValueError as error:
+            raise ValueError(f"{args.out_json} is not a JSON file this tool wrote: {error}") from None
+        if stored.get("settings") == settings:
+            done = stored["runs"]
+    from npgpe.training import write_json
+
+    for k in range(args.runs):
+        for implementation in IMPLEMENTATIONS:
+            if any(r["implementation"] == implementation and r["k"] == k for r in done):
+                continue
+            done.append(_agree_child(implementation, args.task, k, args.runs, args.steps, args.learning_rate))
+            print(f"{implementation} run {k}: final {done[-1]['final']:+.5f}, greedy {done[-1]['greedy']:+.5f}, "
+                  f"{done[-1]['steps_per_second']:.1f} steps/s", flush=True)
+            complete = len(done) == 2 * args.runs
+            write_json(args.out_json, {"description": "SAC in SB3 and in SBX, learning alike? (tools/bench_sac.py "
+                                                      "--agree)", "command": " ".join(sys.argv), "settings": settings,
+                                       "runs": done, "summary": agreement_summary(done) if complete else None})
+    print(json.dumps(agreement_summary(done)))
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -87,8 +170,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out-json", type=Path, required=True)
+    parser.add_argument("--agree", action="store_true", help="check that SB3's and SBX's SAC learn alike instead")
+    parser.add_argument("--runs", type=int, default=5, help="with --agree: runs of each implementation")
+    parser.add_argument("--learning-rate", type=float, default=3e-4, help="with --agree: SAC's learning rate")
     try:
         args = parser.parse_args(argv)
+        if args.agree:
+            import math
+
+            if args.runs < 2 or args.steps <= 100 or not (math.isfinite(args.learning_rate) and args.learning_rate > 0):
+                raise ValueError(f"--agree needs --runs of at least 2, --steps above SAC's first 100 and a positive "
+                                 f"--learning-rate, got {args.runs}, {args.steps} and {args.learning_rate}")
+            import tasks
+
+            tasks.get(args.task)
+            return agree(args)
         if not 100 < args.warmup + 10 <= args.steps:
             raise ValueError(f"--warmup must leave at least 10 timed steps of --steps and pass SAC's first 100, "
                              f"got --warmup {args.warmup}, --steps {args.steps}")

@@ -57,6 +57,25 @@ from npgpe.training import writer_lock
 from npgpe.training.rundir import RESULT, write_curves, write_json
 
 ALGORITHMS = ("ppo", "sac")
+#: Where an algorithm's code comes from: SB3 itself (torch), or SBX, its JAX port with the same defaults
+#: (``pip install sbx-rl``; docs/LEADERBOARD.md, "Cost", measures SAC in both).
+IMPLEMENTATIONS = ("sb3", "sbx")
+#: One XLA thread per process, as ``torch.set_num_threads(1)`` for SB3; read by JAX when it is first imported.
+XLA_ONE_THREAD = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+
+
+def algorithm_class(algorithm: str, implementation: str = "sb3"):
+    """The model class of ``algorithm`` ("ppo", "sac") in ``implementation`` ("sb3", "sbx")."""
+    if implementation == "sbx":
+        import os
+
+        os.environ.setdefault("XLA_FLAGS", XLA_ONE_THREAD)  # no effect once jax is imported
+        import sbx
+
+        return {"ppo": sbx.PPO, "sac": sbx.SAC}[algorithm]
+    import stable_baselines3
+
+    return {"ppo": stable_baselines3.PPO, "sac": stable_baselines3.SAC}[algorithm]
 
 
 def greedy_rollout(model, task: str, seed: int, steps: int | None = None, rngs=None) -> tuple[float, float]:
@@ -83,14 +102,13 @@ def train_cell(task: str, algorithm: str, seed: int, steps: int, hparams: dict, 
                record: Path | None = None) -> dict:
     """One SB3 run: train ``steps`` agent steps (recorded to ``record`` when given), then the greedy score."""
     keep_triton_out()  # Mesa's LLVM and triton's in one process segfault (npgpe/integrations/llvm.py)
-    import stable_baselines3
     import torch
 
     # SB3's small MLPs: one thread beat OpenMP's two on a shared two-core machine (a 256 x 256 layer's
     # forward and backward pass: 2.8 ms against 11.8 ms)
     torch.set_num_threads(torch_threads)
 
-    cls = {"ppo": stable_baselines3.PPO, "sac": stable_baselines3.SAC}[algorithm]
+    cls = algorithm_class(algorithm)
     env = gym.make(envs.env_id(task))
     started = time.perf_counter()
     model = cls("MlpPolicy", env, seed=seed, device="cpu", verbose=0, **hparams)
@@ -131,16 +149,16 @@ def _reward_logger(steps: int):
 
 
 def bench_run(task: str, algorithm: str, k: int, runs: int, steps: int, hparams: dict,
-              torch_threads: int = 1, seed_root: int = bench.HELD_OUT_SEED) -> dict:
+              torch_threads: int = 1, seed_root: int = bench.HELD_OUT_SEED, implementation: str = "sb3") -> dict:
     """Run k of ``runs`` under the leaderboard's protocol (module docstring): final, greedy, window curve.
     ``seed_root`` is the bench cell's seed: the held-out seed, or the tuning seed for ``--tune``."""
-    import stable_baselines3
+    keep_triton_out()  # Mesa's LLVM and triton's in one process segfault (npgpe/integrations/llvm.py)
     import torch
 
     torch.set_num_threads(torch_threads)
     child = np.random.SeedSequence(seed_root).spawn(runs)[k]
     seed = int(child.generate_state(1)[0] % 2 ** 31)
-    cls = {"ppo": stable_baselines3.PPO, "sac": stable_baselines3.SAC}[algorithm]
+    cls = algorithm_class(algorithm, implementation)
     env = gym.make(envs.env_id(task), max_episode_steps=steps)
     started = time.perf_counter()
     model = cls("MlpPolicy", env, seed=seed, device="cpu", verbose=0, **hparams)
@@ -158,7 +176,8 @@ def bench_run(task: str, algorithm: str, k: int, runs: int, steps: int, hparams:
     curve = np.array([log.rewards[a:b].mean() for a, b in zip(starts, ends)])
     tail = final_tail_start(steps)  # the final average: the last 10 % of the steps, as every method's
     return {"final": float(log.rewards[tail:].mean()), "greedy": greedy, "curve": curve, "steps": ends,
-            "sb3_seed": seed, "agent_steps_taken": int(model.num_timesteps), "train_seconds": trained}
+            "sb3_seed": seed, "agent_steps_taken": int(model.num_timesteps), "train_seconds": trained,
+            "implementation": implementation}
 
 
 def cell_name(task: str, algorithm: str, steps: int, seed_root: int = bench.HELD_OUT_SEED,
@@ -311,9 +330,7 @@ def recording_path(record: Path, task: str, algorithm: str, seed: int, cells: in
 
 def score_saved(path: Path, task: str, algorithm: str, seeds: list[int], steps: int | None, out: Path) -> int:
     """``greedy_rollout`` of the SB3 model saved at ``path`` for each seed, written to ``out``."""
-    import stable_baselines3
-
-    cls = {"ppo": stable_baselines3.PPO, "sac": stable_baselines3.SAC}[algorithm]
+    cls = algorithm_class(algorithm)
     try:
         model = cls.load(path, device="cpu")
     except (OSError, ValueError) as error:
