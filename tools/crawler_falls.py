@@ -43,6 +43,7 @@ import numpy as np
 from npgpe.algorithms import learner_names
 from npgpe.cli.common import setting
 from npgpe.algorithms.base import from_upper_entries
+from npgpe.algorithms.registry import identity_hparams
 from npgpe.algorithms.distributions import gaussian_kl, unflatten_cholesky
 from npgpe.training import Callback, Plan, RunConfig, train_chunk
 from npgpe.training.rundir import write_json
@@ -98,6 +99,12 @@ class UpdateSizes(Callback):
         scale = chunk.learner.exploration_scale(start)
         self.sizes["std_min"][:, index], self.sizes["std_max"][:, index] = scale.min(axis=1), scale.max(axis=1)
         self._open_window(chunk)
+
+
+def _identity(measured: dict) -> dict:
+    """A config.json's content without the neutral options at their defaults (``identity_hparams``), so
+    that a measurement made before such an option existed resumes."""
+    return {**measured, "hparams": identity_hparams(measured["run"]["learner"], measured["hparams"])}
 
 
 def run_part(config: RunConfig, trials: tuple[int, ...]) -> dict[str, np.ndarray]:
@@ -272,7 +279,7 @@ def main(argv=None) -> int:
             measured = {"run": asdict(config), "hparams": hparams, "trials": chosen, "part_size": args.part_size}
             if not stored.exists():
                 write_json(stored, measured)
-            if json.loads(stored.read_text()) != measured:
+            if _identity(json.loads(stored.read_text())) != _identity(measured):
                 raise ValueError(f"{args.out} holds parts of another run (its config.json differs)")
     except (ValueError, OSError, KeyError, TypeError) as error:
         print(f"crawler_falls: error: {error}", file=sys.stderr)

@@ -21,10 +21,16 @@ class DivergedError(FloatingPointError):
     """θ of some trial became non-finite."""
 
 
-def number(default, low=-math.inf, high=math.inf, low_open=False, high_open=False, integer=False, doc=""):
-    """A numeric hyper-parameter field with its admissible range (checked by :class:`Hparams`)."""
+def number(default, low=-math.inf, high=math.inf, low_open=False, high_open=False, integer=False, doc="",
+           neutral=False):
+    """A numeric hyper-parameter field with its admissible range (checked by :class:`Hparams`).
+
+    ``neutral``: an option added to a learner after runs of it were kept, whose default leaves the learner
+    as it was; at that default it is left out of a run's identity (``npgpe.experiments.grid.cell_id``), so
+    the cells written before it existed are found again."""
     return field(default=default, metadata={"kind": "number", "low": low, "high": high, "low_open": low_open,
-                                            "high_open": high_open, "integer": integer, "doc": doc})
+                                            "high_open": high_open, "integer": integer, "doc": doc,
+                                            "neutral": neutral})
 
 
 def choice(default, *choices, doc=""):

@@ -24,6 +24,10 @@ class NPGUHparams(GPOMDPHparams):
     fisher_ridge: float = number(1e-3, 0.0, low_open=True, doc="λ of eq. (3)")
     fisher_rate: float = number(0.0, 0.0, 1.0, doc="κ: eq. (3) averages with weight max(1/t, κ) (0: the paper's "
                                                    "1/t; κ > 0 is beyond the paper, docs/FALLS.md)")
+    trust_kl: float = number(0.0, 0.0, doc="δ: θ stays within ½(θ − θ_a)ᵀF_t(θ − θ_a) ≤ δ of the anchor θ_a "
+                                           "(0: no bound, the paper's; beyond the paper, docs/FALLS.md)", neutral=True)
+    trust_window: int = number(1000, 1, integer=True, doc="N: the anchor θ_a is θ of every N-th step",
+                                 neutral=True)
 
 
 class ControlExploration:
@@ -84,7 +88,7 @@ class NPGU(ControlExploration, GPOMDP):
 
     name = "npg-u"
     Hparams = NPGUHparams
-    _STATE = GPOMDP._STATE + ("fisher",)
+    _STATE = GPOMDP._STATE + ("fisher", "anchor")
 
     def __init__(self, controller, rngs, hparams):
         super().__init__(controller, rngs, hparams)
@@ -92,6 +96,8 @@ class NPGU(ControlExploration, GPOMDP):
         self.fisher = np.zeros((self.n_trials, d, d))
         self._ridge = self.hparams["fisher_ridge"] * np.eye(d)  # λI of eq. (3)
         self._rate = self.hparams["fisher_rate"]  # κ
+        self.anchor = self.theta.copy()  # θ_a of the trust region (trust_kl > 0)
+        self._fisher_now = self.fisher  # F_t of the step under way, for limit_step
 
     def precondition(self, eligibility):
         rate = np.maximum(1.0 / (self.steps + 1).astype(float), self._rate)[:, None, None]  # 1/t, or κ once t > 1/κ
@@ -99,7 +105,26 @@ class NPGU(ControlExploration, GPOMDP):
         # eq. (3): F_t = (1 − 1/t) F_{t−1} + (1/t)(∇log π ∇log πᵀ + λI), with max(1/t, κ) for 1/t
         fisher = (1.0 - rate) * self.fisher + rate * (outer + self._ridge)
         natural = np.linalg.solve(fisher, eligibility[:, :, None])[:, :, 0]
+        self._fisher_now = fisher
         return natural, {"fisher": fisher}
+
+    def limit_step(self, step):
+        """With δ = trust_kl > 0: θ + Δθ pulled back toward θ_a along θ + Δθ − θ_a until
+        ½(θ − θ_a)ᵀF_t(θ − θ_a) ≤ δ (F_t: the Fisher of the current policy, so this is the KL between
+        the anchor's policy and the new one to second order); unchanged inside the region."""
+        delta = self.hparams["trust_kl"]
+        if delta == 0.0:
+            return step
+        away = self.theta + step - self.anchor
+        kl = 0.5 * np.einsum("ki,kij,kj->k", away, self._fisher_now, away)
+        scale = np.where(kl > delta, np.sqrt(delta / np.where(kl > delta, kl, 1.0)), 1.0)
+        return self.anchor + scale[:, None] * away - self.theta
+
+    def reinforce(self, r, move: bool = True) -> None:
+        super().reinforce(r, move)
+        if self.hparams["trust_kl"] > 0.0:  # θ_a ← θ every N steps
+            renew = (self.steps % self.hparams["trust_window"]) == 0
+            self.anchor = np.where(renew[:, None], self.theta, self.anchor)
 
 
 register_learner("npg-u", NPGU)

@@ -71,6 +71,13 @@ def learner_class(name: str) -> type:
     return _REGISTRY[canonical_name(name)].cls
 
 
+def identity_hparams(name: str, hparams: Mapping[str, Any]) -> dict[str, Any]:
+    """``hparams`` of learner ``name`` without its neutral options (``number(neutral=True)``) that are at
+    their defaults: what identifies a run, the same before and after such an option was added."""
+    neutral = {f.name: f.default for f in fields(learner_class(name).Hparams) if f.metadata.get("neutral")}
+    return {k: v for k, v in hparams.items() if not (k in neutral and v == neutral[k])}
+
+
 def default_hparams(name: str, task_defaults: Mapping[str, Mapping[str, Any]] | None = None) -> dict[str, Any]:
     """The hyper-parameters of learner ``name``: its class defaults, its registration's, then
     ``task_defaults[name]`` (a task's per-learner defaults, ``TaskSpec.learner_defaults``; None: none)."""

@@ -7,6 +7,7 @@ completed by the defaults (``cell_id``), so a sweep started again reruns only th
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import itertools
 import json
@@ -264,8 +265,12 @@ def canonical(config: RunConfig) -> dict[str, Any]:
     the numbers depend on nothing else (the same seed gives the same bytes for any worker count)."""
     from npgpe.training.api import resolved_config
 
+    from npgpe.algorithms.registry import identity_hparams
+
     resolved = resolved_config(config.to_json())
     resolved.pop("workers")
+    with contextlib.suppress(KeyError):  # a neutral option at its default is no part of the identity
+        resolved["hparams"] = identity_hparams(config.learner, resolved["hparams"])
     return resolved
 
 

@@ -243,6 +243,63 @@ def test_the_fisher_forgets_at_rate_kappa_and_follows_a_shrunken_std(rate):
     np.testing.assert_allclose(np.diag(learner.fisher.mean(axis=0)), np.diag(expected), rtol=0.1)
 
 
+def test_the_trust_region_keeps_theta_within_delta_of_its_anchor_and_is_off_at_zero():
+    """NPG(u) with δ = trust_kl: after every step ½(θ − θ_a)ᵀF_t(θ − θ_a) ≤ δ, with F_t recomputed here from
+    the learner's own F_{t−1} and the step's eligibility (eq. (3) with κ); the bound binds on some steps, on
+    the boundary; θ_a is θ of every N-th step; and δ = 0 gives the unbounded run bit for bit."""
+    def lqr_learner(**extra):
+        return make_learner("npg-u", controller_for("lqr"), generators(range(4)),
+                            task_defaults=tasks.get("lqr").learner_defaults, alpha=0.05, fisher_rate=0.01, **extra)
+
+    delta, window = 0.02, 50
+    bounded, free = lqr_learner(trust_kl=delta, trust_window=window), lqr_learner()
+    unbounded = lqr_learner(trust_kl=0.0)
+    env = [generators(range(100, 104)) for _ in range(3)]
+    s = np.zeros((3, 4))
+    ridge = bounded.hparams["fisher_ridge"] * np.eye(bounded.theta.shape[1])
+    binding = 0
+    for t in range(1, 601):
+        for i, learner in enumerate((bounded, free, unbounded)):
+            fisher_before, anchor = learner.fisher.copy(), learner.anchor.copy()
+            u = Policy(learner, learner.controller).act(s[i][:, None])
+            g = learner.eligibility.copy()
+            noise = np.array([lqr.NOISE_STD * r.standard_normal() for r in env[i]])
+            s[i], reward = lqr.step(s[i], u[:, 0], noise)
+            learner.learn(reward)
+            if learner is bounded:
+                rate = max(1.0 / t, 0.01)
+                fisher = (1 - rate) * fisher_before + rate * (g[:, :, None] * g[:, None, :] + ridge)
+                away = learner.theta - anchor
+                kl = 0.5 * np.array([a @ f @ a for a, f in zip(away, fisher)])
+                assert np.all(kl <= delta * (1 + 1e-9)), (t, kl)
+                binding += int(np.sum(np.isclose(kl, delta, rtol=1e-9)))
+                if t % window == 0:
+                    np.testing.assert_array_equal(learner.anchor, learner.theta)
+                else:
+                    np.testing.assert_array_equal(learner.anchor, anchor)
+    assert binding >= 10
+    np.testing.assert_array_equal(unbounded.theta, free.theta)
+    assert not np.array_equal(bounded.theta, free.theta)
+
+
+def test_the_trust_region_resumes_from_its_state_bit_for_bit():
+    """The anchor θ_a is state: a learner restored mid-window continues as the one that ran on."""
+    def lqr_learner(rngs):
+        return make_learner("npg-u", controller_for("lqr"), rngs, task_defaults=tasks.get("lqr").learner_defaults,
+                            alpha=0.05, trust_kl=0.02, trust_window=70)
+
+    learner_rngs, env_rngs = generators([1, 2]), generators([3, 4])
+    whole = lqr_learner(learner_rngs)
+    _, s = run_lqr(whole, env_rngs, 100)
+    saved, saved_rngs = whole.state_dict(), (copy.deepcopy(learner_rngs), copy.deepcopy(env_rngs))
+    assert not np.array_equal(saved["anchor"], saved["theta"])
+    reference, _ = run_lqr(whole, env_rngs, 100, state=s.copy())
+    resumed = lqr_learner(saved_rngs[0])
+    resumed.load_state_dict(saved)
+    continued, _ = run_lqr(resumed, saved_rngs[1], 100, state=s.copy())
+    np.testing.assert_array_equal(continued, reference)
+
+
 # ----------------------------------------------------------------------------- learning the LQR
 
 STEPS = 20_000

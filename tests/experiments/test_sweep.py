@@ -173,6 +173,29 @@ def test_cell_identity_is_the_config_completed_by_its_defaults():
     assert sweep.cell_id(plain) == sweep.cell_id(explicit) != sweep.cell_id(other_seed)
 
 
+def test_a_neutral_option_at_its_default_is_no_part_of_a_cells_identity():
+    """NPG(u)'s trust region (trust_kl, trust_window) came after npg-u cells were kept: at its defaults the
+    id is the hash of the completed config without those two keys, as it was before they existed; set,
+    it is a different cell."""
+    import hashlib
+
+    from npgpe.training.api import resolved_config
+
+    config = sweep.make_config(task="crawler", learner="npg-u", steps=100, seed=3, hparams={"alpha": 0.1})
+    explicit = sweep.make_config(task="crawler", learner="npg-u", steps=100, seed=3,
+                                 hparams={"alpha": 0.1, "trust_kl": 0.0, "trust_window": 1000})
+    form = resolved_config(config.to_json())
+    form.pop("workers")
+    assert {"trust_kl", "trust_window"} <= set(form["hparams"])
+    form["hparams"] = {k: v for k, v in form["hparams"].items() if k not in ("trust_kl", "trust_window")}
+    form["agent"] = form.pop("learner")
+    before = hashlib.sha256(json.dumps(form, sort_keys=True).encode()).hexdigest()
+    assert sweep.cell_id(config) == sweep.cell_id(explicit) == before
+    bounded = sweep.make_config(task="crawler", learner="npg-u", steps=100, seed=3,
+                                hparams={"alpha": 0.1, "trust_kl": 0.5})
+    assert sweep.cell_id(bounded) != before
+
+
 def test_random_samples_are_shared_by_learners_and_in_range():
     spec = _spec(grid=[], sample=["alpha=loguniform:0.001:0.1", "init_std=uniform:0.2:1"], samples=3,
                  sample_seed=7)

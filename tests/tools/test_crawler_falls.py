@@ -61,3 +61,23 @@ def test_another_runs_parts_and_bad_input_are_one_line(tmp_path):
                         (["--set", "alpha=-1"], "alpha"), (["--part-size", "0"], "part-size")):
         result = _falls("--learner", "npg-u", "--trials", "1", "--steps", "40", "--window", "20", "--out", str(out), *args)
         assert result.returncode == 2 and words in result.stderr and len(result.stderr.strip().splitlines()) == 1, result.stderr
+
+
+@pytest.mark.heavy
+def test_a_measurement_made_before_a_neutral_option_existed_resumes(tmp_path):
+    """config.json written without NPG(u)'s trust region (its keys dropped, as before they existed): the same
+    command finds its parts; with the option set it is another run."""
+    out = tmp_path / "falls"
+    args = ["--learner", "npg-u", "--trials", "2", "--steps", "40", "--window", "20", "--part-size", "1",
+            "--out", str(out)]
+    assert _falls(*args).returncode == 0
+    config = json.loads((out / "config.json").read_text())
+    for key in ("trust_kl", "trust_window"):
+        del config["hparams"][key]
+    (out / "config.json").write_text(json.dumps(config))
+    (out / "part-0001.npz").unlink()
+    again = _falls(*args)
+    assert again.returncode == 0, again.stderr
+    assert [line.split(":")[0] for line in again.stdout.splitlines() if line.startswith("trials ")] == ["trials 1–1"]
+    bounded = _falls(*args, "--set", "trust_kl=0.5")
+    assert bounded.returncode == 2 and "another run" in bounded.stderr
