@@ -117,8 +117,11 @@ class NPGU(ControlExploration, GPOMDP):
             return step
         away = self.theta + step - self.anchor
         kl = 0.5 * np.einsum("ki,kij,kj->k", away, self._fisher_now, away)
-        scale = np.where(kl > delta, np.sqrt(delta / np.where(kl > delta, kl, 1.0)), 1.0)
-        return self.anchor + scale[:, None] * away - self.theta
+        outside = kl > delta
+        if not outside.any():
+            return step
+        pulled = self.anchor + np.sqrt(delta / np.where(outside, kl, 1.0))[:, None] * away - self.theta
+        return np.where(outside[:, None], pulled, step)  # inside: Δθ itself, not its round trip through θ_a
 
     def reinforce(self, r, move: bool = True) -> None:
         super().reinforce(r, move)

@@ -246,20 +246,21 @@ def test_the_fisher_forgets_at_rate_kappa_and_follows_a_shrunken_std(rate):
 def test_the_trust_region_keeps_theta_within_delta_of_its_anchor_and_is_off_at_zero():
     """NPG(u) with δ = trust_kl: after every step ½(θ − θ_a)ᵀF_t(θ − θ_a) ≤ δ, with F_t recomputed here from
     the learner's own F_{t−1} and the step's eligibility (eq. (3) with κ); the bound binds on some steps, on
-    the boundary; θ_a is θ of every N-th step; and δ = 0 gives the unbounded run bit for bit."""
+    the boundary; θ_a is θ of every N-th step; and δ = 0, or a δ it never reaches, gives the unbounded run
+    bit for bit."""
     def lqr_learner(**extra):
         return make_learner("npg-u", controller_for("lqr"), generators(range(4)),
                             task_defaults=tasks.get("lqr").learner_defaults, alpha=0.05, fisher_rate=0.01, **extra)
 
     delta, window = 0.02, 50
     bounded, free = lqr_learner(trust_kl=delta, trust_window=window), lqr_learner()
-    unbounded = lqr_learner(trust_kl=0.0)
-    env = [generators(range(100, 104)) for _ in range(3)]
-    s = np.zeros((3, 4))
+    unbounded, never_binding = lqr_learner(trust_kl=0.0), lqr_learner(trust_kl=1e12)
+    env = [generators(range(100, 104)) for _ in range(4)]
+    s = np.zeros((4, 4))
     ridge = bounded.hparams["fisher_ridge"] * np.eye(bounded.theta.shape[1])
     binding = 0
     for t in range(1, 601):
-        for i, learner in enumerate((bounded, free, unbounded)):
+        for i, learner in enumerate((bounded, free, unbounded, never_binding)):
             fisher_before, anchor = learner.fisher.copy(), learner.anchor.copy()
             u = Policy(learner, learner.controller).act(s[i][:, None])
             g = learner.eligibility.copy()
@@ -279,6 +280,7 @@ def test_the_trust_region_keeps_theta_within_delta_of_its_anchor_and_is_off_at_z
                     np.testing.assert_array_equal(learner.anchor, anchor)
     assert binding >= 10
     np.testing.assert_array_equal(unbounded.theta, free.theta)
+    np.testing.assert_array_equal(never_binding.theta, free.theta)  # a bound that never binds changes no bit
     assert not np.array_equal(bounded.theta, free.theta)
 
 
