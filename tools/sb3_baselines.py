@@ -5,6 +5,7 @@
                                   [--hparams KEY=VALUE ...] [--torch-threads 1] [--json PATH] [--record PATH]
     python tools/sb3_baselines.py --tune DIR [--runs 4] ...      # the learning-rate tuning
     python tools/sb3_baselines.py --bench DIR [--runs 20] [--tuned DIR/hparams.json] ...
+    python tools/sb3_baselines.py --bench DIR --implementation sbx ...   # SBX's port (pip install -e ".[sbx]")
     python tools/sb3_baselines.py --score MODEL.zip --tasks crawler --algos ppo [--seeds 0] [--greedy-steps N]
 
 Each (task, algorithm, seed) cell trains SB3's algorithm with its default hyper-parameters (``--hparams``
@@ -30,6 +31,10 @@ same extension rounds toward an edge, the choice the best lower quartile of the 
 reward): nine rates a quarter decade apart around SB3's default 3e-4 (3e-5 ... 3e-3), written to
 DIR/hparams.json; ``--bench DIR --tuned TUNE_DIR/hparams.json`` then
 runs the held-out cells with it. Both resume: a finished cell is read back, not rerun.
+
+``--implementation sbx`` runs SBX's SAC or PPO (the JAX port of SB3, the same defaults, one XLA thread per
+process) under ``--bench`` or ``--tune``, in cells of their own (``TASK-sac-sbx-...``, ``implementation``
+in result.json); tools/bench_sac.py measures its speed and checks that it learns as SB3's does.
 
 ``--record PATH`` writes the training of each cell to a rerun recording (``npgpe.sb3.RecordingCallback``:
 the joint, reward and 3-D streams of an NPGPE run), ``npgpe replay PATH`` opens it: PATH itself for one
@@ -181,14 +186,15 @@ def bench_run(task: str, algorithm: str, k: int, runs: int, steps: int, hparams:
 
 
 def cell_name(task: str, algorithm: str, steps: int, seed_root: int = bench.HELD_OUT_SEED,
-              learning_rate: float | None = None) -> str:
-    """A bench cell's directory name; a tuning cell's names its learning rate too."""
+              learning_rate: float | None = None, implementation: str = "sb3") -> str:
+    """A bench cell's directory name; a tuning cell's names its learning rate too, and SBX's cells say so."""
     rate = "" if learning_rate is None else f"-lr{learning_rate:.3g}"
-    return f"{task}-{algorithm}{rate}-seed{seed_root}-{steps}"
+    port = "" if implementation == "sb3" else f"-{implementation}"
+    return f"{task}-{algorithm}{port}{rate}-seed{seed_root}-{steps}"
 
 
 def write_bench_cell(out: Path, name: str, task: str, algorithm: str, steps: int, runs: list[dict], hparams: dict,
-                     seed_root: int) -> dict:
+                     seed_root: int, implementation: str = "sb3") -> dict:
     """``out``/cells/NAME/ (result.json, curves.npz) and its results.csv row."""
     import csv
 
@@ -202,7 +208,7 @@ def write_bench_cell(out: Path, name: str, task: str, algorithm: str, steps: int
               "greedy_average_reward_per_trial": greedy, "greedy_steps": bench.GREEDY_STEPS, "diverged": False,
               "invalid_physics": None, "sb3_seeds": [r["sb3_seed"] for r in runs],
               "agent_steps_taken": [r["agent_steps_taken"] for r in runs],
-              "wall_seconds": float(sum(r["train_seconds"] for r in runs))}
+              "wall_seconds": float(sum(r["train_seconds"] for r in runs)), "implementation": implementation}
     write_json(cell / RESULT, result)  # the run directory's files, written whole or not at all
     write_curves(cell, {"window_reward": np.array([r["curve"] for r in runs]), "steps": runs[0]["steps"]})
     rows_file = out / "results.csv"
@@ -222,23 +228,27 @@ def write_bench_cell(out: Path, name: str, task: str, algorithm: str, steps: int
     return result
 
 
-def stored_cell(out: Path, name: str, runs: int, hparams: dict) -> dict | None:
-    """The result of cell ``name`` when ``out`` holds it finished with the same runs and hyper-parameters."""
+def stored_cell(out: Path, name: str, runs: int, hparams: dict, implementation: str = "sb3") -> dict | None:
+    """The result of cell ``name`` when ``out`` holds it finished with the same runs, hyper-parameters and
+    implementation (a cell from before SBX was an option is SB3's)."""
     try:
         result = json.loads((out / "cells" / name / RESULT).read_text())
     except (OSError, ValueError):
         return None
-    return result if result.get("trials") == runs and result.get("hparams") == hparams else None
+    same = (result.get("trials"), result.get("hparams"), result.get("implementation", "sb3")) == (runs, hparams,
+                                                                                                  implementation)
+    return result if same else None
 
 
 def run_cell(out: Path, task: str, algorithm: str, steps: int, runs: int, hparams: dict, torch_threads: int,
-             seed_root: int = bench.HELD_OUT_SEED, name: str | None = None) -> dict:
+             seed_root: int = bench.HELD_OUT_SEED, name: str | None = None, implementation: str = "sb3") -> dict:
     """The cell's result: read back when ``out`` holds it finished (resumable), else trained and written."""
-    name = name or cell_name(task, algorithm, steps, seed_root)
-    result = stored_cell(out, name, runs, hparams)
+    name = name or cell_name(task, algorithm, steps, seed_root, implementation=implementation)
+    result = stored_cell(out, name, runs, hparams, implementation)
     if result is None:
-        trained = [bench_run(task, algorithm, k, runs, steps, hparams, torch_threads, seed_root) for k in range(runs)]
-        result = write_bench_cell(out, name, task, algorithm, steps, trained, hparams, seed_root)
+        trained = [bench_run(task, algorithm, k, runs, steps, hparams, torch_threads, seed_root, implementation)
+                   for k in range(runs)]
+        result = write_bench_cell(out, name, task, algorithm, steps, trained, hparams, seed_root, implementation)
     return result
 
 
@@ -273,7 +283,7 @@ def learning_rates() -> list[float]:
 
 
 def tune(out: Path, task_names: list[str], algorithms: list[str], steps: int, runs: int, hparams: dict,
-         torch_threads: int) -> dict:
+         torch_threads: int, implementation: str = "sb3") -> dict:
     """The learning-rate tuning on the tuning seed (resumable, one cell per grid point), and its table:
     for each task and algorithm the rate with the highest lower quartile of its runs' final average
     reward after the nine rates and ``tuning.ROUNDS`` extension rounds (the rule of ``npgpe bench
@@ -285,8 +295,9 @@ def tune(out: Path, task_names: list[str], algorithms: list[str], steps: int, ru
 
             def run(rate):
                 point = {**hparams, "learning_rate": rate}
-                name = cell_name(task, algorithm, steps, bench.TUNING_SEED, rate)
-                result = run_cell(out, task, algorithm, steps, runs, point, torch_threads, bench.TUNING_SEED, name)
+                name = cell_name(task, algorithm, steps, bench.TUNING_SEED, rate, implementation)
+                result = run_cell(out, task, algorithm, steps, runs, point, torch_threads, bench.TUNING_SEED, name,
+                                  implementation)
                 results[rate] = result
                 print(f"{task:>8} {algorithm} learning_rate {rate:<8g}: final {result['final_average_reward']:+.5f}, "
                       f"greedy {result['greedy_average_reward']:+.5f} over {runs} runs", flush=True)
@@ -309,8 +320,10 @@ def tune(out: Path, task_names: list[str], algorithms: list[str], steps: int, ru
                 "tuning_final_lower_quartile": tuning.lower_quartiles(points)[rates.index(best)],
                 "tuning_final_average_reward": results[best]["final_average_reward"],
                 "axes": {"learning_rate": state},
-                "source": f"tools/sb3_baselines.py --tune: best lower quartile of the final average reward of "
-                          f"{len(results)} learning rates x {runs} runs x {steps} steps on seed {bench.TUNING_SEED}",
+                "source": f"tools/sb3_baselines.py --tune --implementation {implementation}: best lower quartile of "
+                          f"the final average reward of {len(results)} learning rates x {runs} runs x {steps} steps "
+                          f"on seed {bench.TUNING_SEED}",
+                "implementation": implementation,
                 "grid": {f"{rate:g}": r["final_average_reward"] for rate, r in results.items()}}
     doc = {"description": "Learning rates of Stable-Baselines3's algorithms per task, chosen by "
                           "tools/sb3_baselines.py --tune with the leaderboard's tuning rule (docs/LEADERBOARD.md)",
@@ -367,6 +380,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", type=int, nargs="+", default=list(range(20)))
     parser.add_argument("--hparams", type=_hparam, nargs="*", default=[], help="SB3 keyword arguments, KEY=VALUE")
     parser.add_argument("--torch-threads", type=int, default=1, help="torch's CPU threads per run")
+    parser.add_argument("--implementation", choices=IMPLEMENTATIONS, default="sb3",
+                        help="with --bench and --tune: SB3 itself, or SBX, its JAX port (pip install sbx-rl; one XLA "
+                             "thread per process)")
     parser.add_argument("--json", type=Path, default=None, help="default docs/results/sb3_baselines.json")
     parser.add_argument("--record", type=Path, metavar="PATH", help="rerun recording(s) of the training (.rrd)")
     parser.add_argument("--bench", type=Path, metavar="DIR", help="the leaderboard's protocol, into this bench directory")
@@ -400,6 +416,15 @@ def main(argv: list[str] | None = None) -> int:
         print('error: stable-baselines3 is not installed: pip install -e ".[baselines]" '
               "--extra-index-url https://download.pytorch.org/whl/cpu", file=sys.stderr)
         return 2
+    if args.implementation == "sbx":
+        try:
+            import sbx  # noqa: F401
+        except ImportError:
+            print("error: --implementation sbx needs SBX: pip install sbx-rl", file=sys.stderr)
+            return 2
+        if args.bench is None and args.tune is None:
+            print("error: --implementation sbx goes with --bench or --tune", file=sys.stderr)
+            return 2
     if args.record is not None and args.record.suffix != ".rrd":
         print(f"error: --record must name an .rrd file, got {args.record}", file=sys.stderr)
         return 2
@@ -428,7 +453,8 @@ def main(argv: list[str] | None = None) -> int:
         args.tune.mkdir(parents=True, exist_ok=True)
         try:
             with writer_lock.held(args.tune):  # one writer, as for npgpe bench's directories
-                tune(args.tune, args.tasks, args.algos, args.steps, args.runs or 4, hparams, args.torch_threads)
+                tune(args.tune, args.tasks, args.algos, args.steps, args.runs or 4, hparams, args.torch_threads,
+                     args.implementation)
         except writer_lock.DirectoryBusy as error:
             print(f"error: {error}", file=sys.stderr)
             return 2
@@ -461,7 +487,8 @@ def bench_cells(args, runs: int, tuned, hparams) -> None:
         for algorithm in args.algos:
             point = {**tuned.get(task, {}).get(algorithm, {}), **hparams}
             used.setdefault(task, {})[algorithm] = point
-            result = run_cell(args.bench, task, algorithm, args.steps, runs, point, args.torch_threads)
+            result = run_cell(args.bench, task, algorithm, args.steps, runs, point, args.torch_threads,
+                              implementation=args.implementation)
             print(f"{task:>8} {algorithm}: final {result['final_average_reward']:+.5f}, greedy "
                   f"{result['greedy_average_reward']:+.5f} per step over {runs} runs, {args.steps} steps")
             write_bench_spec(args.bench, runs, used,

@@ -255,3 +255,37 @@ def test_sb3_learning_rate_tuning_chooses_the_best_cell_and_the_bench_uses_it(tm
     bad = subprocess.run([*args, "--bench", str(out), "--tuned", str(tmp_path / "missing.json")], cwd=ROOT,
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "--tuned" in bad.stderr and "missing.json" in bad.stderr
+
+
+def _sac_bench(out: Path, implementation: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(ROOT / "tools" / "sb3_baselines.py"), "--tasks", "lqr", "--algos",
+                           "sac", "--steps", "150", "--bench", str(out), "--runs", "2", "--hparams", "learning_starts=50",
+                           "--implementation", implementation], cwd=ROOT, capture_output=True, text=True, timeout=300)
+
+
+def test_sac_in_sbx_is_its_own_cell_beside_sb3s(tmp_path):
+    """--implementation sbx: SBX's SAC (JAX) under the same protocol, in a cell of its own that says so; a
+    rerun reads it back; SB3's cell of the same settings is another."""
+    pytest.importorskip("sbx", reason="SBX is not installed: pip install sbx-rl")
+    from npgpe.experiments import bench
+
+    out = tmp_path / "sac"
+    done = _sac_bench(out, "sbx")
+    assert done.returncode == 0, done.stderr
+    cell = out / "cells" / f"lqr-sac-sbx-seed{bench.HELD_OUT_SEED}-150"
+    result = json.loads((cell / "result.json").read_text())
+    assert result["implementation"] == "sbx" and result["learner"] == "sac" and result["trials"] == 2
+    assert all(np.isfinite(result["final_average_reward_per_trial"]))
+    stamp = (cell / "result.json").stat().st_mtime_ns
+    assert _sac_bench(out, "sbx").returncode == 0 and (cell / "result.json").stat().st_mtime_ns == stamp
+    assert _sac_bench(out, "sb3").returncode == 0
+    theirs = json.loads((out / "cells" / f"lqr-sac-seed{bench.HELD_OUT_SEED}-150" / "result.json").read_text())
+    assert theirs["implementation"] == "sb3"
+
+
+def test_sbx_without_a_bench_is_a_one_line_error(tmp_path):
+    done = subprocess.run([sys.executable, str(ROOT / "tools" / "sb3_baselines.py"), "--tasks", "lqr", "--algos",
+                           "sac", "--steps", "150", "--implementation", "sbx", "--json", str(tmp_path / "x.json")],
+                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and done.stderr.count("\n") == 1 and "implementation" in done.stderr, done.stderr
+    assert not (tmp_path / "x.json").exists()
