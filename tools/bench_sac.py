@@ -113,9 +113,9 @@ def _agree_child(implementation: str, task: str, k: int, runs: int, steps: int, 
 
 
 def welch_t(a: list[float], b: list[float]) -> float:
-    """Welch's t of mean(b) − mean(a)."""
-    return (statistics.mean(b) - statistics.mean(a)) / (statistics.variance(a) / len(a)
-                                                         + statistics.variance(b) / len(b)) ** 0.5
+    """Welch's t of mean(b) − mean(a) (NaN where both samples are constant)."""
+    spread = (statistics.variance(a) / len(a) + statistics.variance(b) / len(b)) ** 0.5
+    return (statistics.mean(b) - statistics.mean(a)) / spread if spread > 0 else float("nan")
 
 
 def agreement_summary(runs: list[dict]) -> dict:
@@ -141,8 +141,14 @@ def agree(args) -> int:
             stored = json.loads(args.out_json.read_text())
         except ValueError as error:
             raise ValueError(f"{args.out_json} is not a JSON file this tool wrote: {error}") from None
-        if stored.get("settings") == settings:
-            done = stored["runs"]
+        runs = stored.get("runs") if isinstance(stored, dict) else None
+        if not (isinstance(runs, list) and all(isinstance(r, dict) and r.get("implementation") in IMPLEMENTATIONS
+                                               and isinstance(r.get("k"), int) for r in runs)):
+            raise ValueError(f"{args.out_json} is not an agreement check this tool wrote")
+        if stored.get("settings") != settings:  # never overwrite another check's runs
+            raise ValueError(f"{args.out_json} holds a check with other settings ({stored.get('settings')}); "
+                             f"name another --out-json")
+        done = runs
     from npgpe.training import write_json
 
     for k in range(args.runs):
@@ -198,7 +204,7 @@ def main(argv: list[str] | None = None) -> int:
             for implementation in IMPLEMENTATIONS:
                 runs.append(_child(implementation, args.task, args.steps, args.warmup, args.seed + repeat))
                 print(f"{implementation} repeat {repeat}: {runs[-1]['steps_per_second']:.1f} steps/s", flush=True)
-    except (UsageError, ValueError, RuntimeError) as error:
+    except (UsageError, ValueError, RuntimeError, OSError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     rates = {i: [r["steps_per_second"] for r in runs if r["implementation"] == i] for i in IMPLEMENTATIONS}

@@ -104,7 +104,9 @@ class UpdateSizes(Callback):
 def _identity(measured: dict) -> dict:
     """A config.json's content without the neutral options at their defaults (``identity_hparams``), so
     that a measurement made before such an option existed resumes."""
-    return {**measured, "hparams": identity_hparams(measured["run"]["learner"], measured["hparams"])}
+    learner = measured["run"]["learner"]
+    run = {**measured["run"], "hparams": identity_hparams(learner, measured["run"]["hparams"])}
+    return {**measured, "run": run, "hparams": identity_hparams(learner, measured["hparams"])}
 
 
 def run_part(config: RunConfig, trials: tuple[int, ...]) -> dict[str, np.ndarray]:
@@ -281,7 +283,7 @@ def main(argv=None) -> int:
                 write_json(stored, measured)
             if _identity(json.loads(stored.read_text())) != _identity(measured):
                 raise ValueError(f"{args.out} holds parts of another run (its config.json differs)")
-    except (ValueError, OSError, KeyError, TypeError) as error:
+    except (ValueError, OSError, KeyError, TypeError, AttributeError) as error:
         print(f"crawler_falls: error: {error}", file=sys.stderr)
         return 2
     chunks = _chunks(chosen, args.part_size)

@@ -69,6 +69,12 @@ IMPLEMENTATIONS = ("sb3", "sbx")
 XLA_ONE_THREAD = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 
 
+def method_name(algorithm: str, implementation: str = "sb3") -> str:
+    """The bench's name for ``algorithm`` in ``implementation``: "sac" for SB3's, "sac-sbx" for SBX's, so that
+    both can stand in one bench directory and its report."""
+    return algorithm if implementation == "sb3" else f"{algorithm}-{implementation}"
+
+
 def algorithm_class(algorithm: str, implementation: str = "sb3"):
     """The model class of ``algorithm`` ("ppo", "sac") in ``implementation`` ("sb3", "sbx")."""
     if implementation == "sbx":
@@ -189,8 +195,7 @@ def cell_name(task: str, algorithm: str, steps: int, seed_root: int = bench.HELD
               learning_rate: float | None = None, implementation: str = "sb3") -> str:
     """A bench cell's directory name; a tuning cell's names its learning rate too, and SBX's cells say so."""
     rate = "" if learning_rate is None else f"-lr{learning_rate:.3g}"
-    port = "" if implementation == "sb3" else f"-{implementation}"
-    return f"{task}-{algorithm}{port}{rate}-seed{seed_root}-{steps}"
+    return f"{task}-{method_name(algorithm, implementation)}{rate}-seed{seed_root}-{steps}"
 
 
 def write_bench_cell(out: Path, name: str, task: str, algorithm: str, steps: int, runs: list[dict], hparams: dict,
@@ -202,7 +207,8 @@ def write_bench_cell(out: Path, name: str, task: str, algorithm: str, steps: int
     cell.mkdir(parents=True, exist_ok=True)
     final = [r["final"] for r in runs]
     greedy = [r["greedy"] for r in runs]
-    result = {"task": task, "learner": algorithm, "steps": steps, "trials": len(runs), "seed": seed_root,
+    method = method_name(algorithm, implementation)
+    result = {"task": task, "learner": method, "steps": steps, "trials": len(runs), "seed": seed_root,
               "hparams": hparams, "final_average_reward": float(np.mean(final)),
               "final_average_reward_per_trial": final, "greedy_average_reward": float(np.mean(greedy)),
               "greedy_average_reward_per_trial": greedy, "greedy_steps": bench.GREEDY_STEPS, "diverged": False,
@@ -218,7 +224,7 @@ def write_bench_cell(out: Path, name: str, task: str, algorithm: str, steps: int
     if rows_file.exists():
         with open(rows_file, newline="") as handle:
             rows = [r for r in csv.DictReader(handle) if r["run_dir"] != f"cells/{name}"]
-    rows.append({"task": task, "learner": algorithm, "steps": steps, "trials": len(runs), "status": "done",
+    rows.append({"task": task, "learner": method, "steps": steps, "trials": len(runs), "status": "done",
                  "reason": "", "final_average_reward": result["final_average_reward"],
                  "greedy_average_reward": result["greedy_average_reward"], "run_dir": f"cells/{name}"})
     with open(rows_file, "w", newline="") as handle:
@@ -262,8 +268,8 @@ def write_bench_spec(out: Path, runs: int, hparams: dict[str, dict[str, dict]], 
             "methods": list(dict.fromkeys(r["learner"] for r in rows)),
             "budgets": sorted({int(r["steps"]) for r in rows}), "runs": runs, "seed": bench.HELD_OUT_SEED,
             "greedy_steps": bench.GREEDY_STEPS,
-            "hparams": {t: {a: h for a, h in algos.items() if h} for t, algos in hparams.items()
-                        if any(algos.values())},
+            "hparams": {t: {a: h for a, h in algos.items() if h}
+                        for t, algos in _merged(out / bench.BENCH_FILE, "hparams", hparams).items() if any(algos.values())},
             "invocations": invocations}
     write_json(out / bench.BENCH_FILE, spec)
 
@@ -315,7 +321,7 @@ def tune(out: Path, task_names: list[str], algorithms: list[str], steps: int, ru
                 for point in missing:
                     run(point["learning_rate"])
             state = "edge: rounds" if status["learning_rate"] == "edge" else status["learning_rate"]
-            table.setdefault(task, {})[algorithm] = {
+            table.setdefault(task, {})[method_name(algorithm, implementation)] = {
                 "hparams": {**hparams, "learning_rate": best},
                 "tuning_final_lower_quartile": tuning.lower_quartiles(points)[rates.index(best)],
                 "tuning_final_average_reward": results[best]["final_average_reward"],
@@ -329,9 +335,22 @@ def tune(out: Path, task_names: list[str], algorithms: list[str], steps: int, ru
                           "tools/sb3_baselines.py --tune with the leaderboard's tuning rule (docs/LEADERBOARD.md)",
            "tuning": {"seed": bench.TUNING_SEED, "budget": steps, "trials": runs,
                       "learning_rates": learning_rates(), "rounds": tuning.ROUNDS, "quantile": tuning.QUANTILE},
-           "tasks": table}
+           "tasks": _merged(out / bench.TUNE_FILE, "tasks", table)}
     write_json(out / bench.TUNE_FILE, doc)
     return doc
+
+
+def _merged(path: Path, key: str, new: dict[str, dict]) -> dict[str, dict]:
+    """``path``'s ``key`` table (task → method → entry) updated with ``new``: an invocation for some methods
+    keeps the others' entries (a missing or unreadable file keeps nothing)."""
+    try:
+        stored = json.loads(path.read_text()).get(key, {})
+    except (OSError, ValueError, AttributeError):
+        stored = {}
+    merged = {task: dict(methods) for task, methods in stored.items() if isinstance(methods, dict)}
+    for task, methods in new.items():
+        merged.setdefault(task, {}).update(methods)
+    return merged
 
 
 def recording_path(record: Path, task: str, algorithm: str, seed: int, cells: int) -> Path:
@@ -417,13 +436,13 @@ def main(argv: list[str] | None = None) -> int:
               "--extra-index-url https://download.pytorch.org/whl/cpu", file=sys.stderr)
         return 2
     if args.implementation == "sbx":
-        try:
-            import sbx  # noqa: F401
-        except ImportError:
-            print("error: --implementation sbx needs SBX: pip install sbx-rl", file=sys.stderr)
-            return 2
         if args.bench is None and args.tune is None:
             print("error: --implementation sbx goes with --bench or --tune", file=sys.stderr)
+            return 2
+        import importlib.util
+
+        if importlib.util.find_spec("sbx") is None:  # found, not imported: JAX reads XLA_FLAGS at its import
+            print("error: --implementation sbx needs SBX: pip install sbx-rl", file=sys.stderr)
             return 2
     if args.record is not None and args.record.suffix != ".rrd":
         print(f"error: --record must name an .rrd file, got {args.record}", file=sys.stderr)
@@ -485,11 +504,12 @@ def bench_cells(args, runs: int, tuned, hparams) -> None:
     used: dict[str, dict[str, dict]] = {}
     for task in args.tasks:
         for algorithm in args.algos:
-            point = {**tuned.get(task, {}).get(algorithm, {}), **hparams}
-            used.setdefault(task, {})[algorithm] = point
+            method = method_name(algorithm, args.implementation)  # a --tuned table's entries are by method
+            point = {**tuned.get(task, {}).get(method, {}), **hparams}
+            used.setdefault(task, {})[method] = point
             result = run_cell(args.bench, task, algorithm, args.steps, runs, point, args.torch_threads,
                               implementation=args.implementation)
-            print(f"{task:>8} {algorithm}: final {result['final_average_reward']:+.5f}, greedy "
+            print(f"{task:>8} {method}: final {result['final_average_reward']:+.5f}, greedy "
                   f"{result['greedy_average_reward']:+.5f} per step over {runs} runs, {args.steps} steps")
             write_bench_spec(args.bench, runs, used,
                              [*before, {"wall_seconds": time.perf_counter() - started, "tool": "sb3_baselines.py"}])

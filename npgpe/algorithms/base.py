@@ -27,7 +27,8 @@ def number(default, low=-math.inf, high=math.inf, low_open=False, high_open=Fals
 
     ``neutral``: an option added to a learner after runs of it were kept, whose default leaves the learner
     as it was; at that default it is left out of a run's identity (``npgpe.experiments.grid.cell_id``), so
-    the cells written before it existed are found again."""
+    the cells written before it existed are found again. ``neutral="other"``: neutral only while the
+    option ``other`` is at its default too (a setting of a switch that is off)."""
     return field(default=default, metadata={"kind": "number", "low": low, "high": high, "low_open": low_open,
                                             "high_open": high_open, "integer": integer, "doc": doc,
                                             "neutral": neutral})

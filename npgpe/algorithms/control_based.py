@@ -27,7 +27,7 @@ class NPGUHparams(GPOMDPHparams):
     trust_kl: float = number(0.0, 0.0, doc="δ: θ stays within ½(θ − θ_a)ᵀF_t(θ − θ_a) ≤ δ of the anchor θ_a "
                                            "(0: no bound, the paper's; beyond the paper, docs/FALLS.md)", neutral=True)
     trust_window: int = number(1000, 1, integer=True, doc="N: the anchor θ_a is θ of every N-th step",
-                                 neutral=True)
+                               neutral="trust_kl")
 
 
 class ControlExploration:
@@ -88,7 +88,7 @@ class NPGU(ControlExploration, GPOMDP):
 
     name = "npg-u"
     Hparams = NPGUHparams
-    _STATE = GPOMDP._STATE + ("fisher", "anchor")
+    _STATE = GPOMDP._STATE + ("fisher",)
 
     def __init__(self, controller, rngs, hparams):
         super().__init__(controller, rngs, hparams)
@@ -96,8 +96,11 @@ class NPGU(ControlExploration, GPOMDP):
         self.fisher = np.zeros((self.n_trials, d, d))
         self._ridge = self.hparams["fisher_ridge"] * np.eye(d)  # λI of eq. (3)
         self._rate = self.hparams["fisher_rate"]  # κ
-        self.anchor = self.theta.copy()  # θ_a of the trust region (trust_kl > 0)
         self._fisher_now = self.fisher  # F_t of the step under way, for limit_step
+        self._bounded = self.hparams["trust_kl"] > 0.0
+        self.anchor = self.theta.copy()  # θ_a of the trust region
+        if self._bounded:  # state only where it is used: an unbounded learner's checkpoints are as before
+            self._STATE = self._STATE + ("anchor",)
 
     def precondition(self, eligibility):
         rate = np.maximum(1.0 / (self.steps + 1).astype(float), self._rate)[:, None, None]  # 1/t, or κ once t > 1/κ
@@ -110,22 +113,26 @@ class NPGU(ControlExploration, GPOMDP):
 
     def limit_step(self, step):
         """With δ = trust_kl > 0: θ + Δθ pulled back toward θ_a along θ + Δθ − θ_a until
-        ½(θ − θ_a)ᵀF_t(θ − θ_a) ≤ δ (F_t: the Fisher of the current policy, so this is the KL between
-        the anchor's policy and the new one to second order); unchanged inside the region."""
+        ½(θ − θ_a)ᵀF_t(θ − θ_a) ≤ δ, unchanged inside the region. With κ > 0, F_t is the Fisher of the
+        last ~1/κ steps' policies, so this is about the KL between the anchor's policy and the new one to
+        second order. The floor on D's diagonal (``min_std``), applied after, may leave θ just outside."""
         delta = self.hparams["trust_kl"]
-        if delta == 0.0:
+        if not self._bounded:
             return step
         away = self.theta + step - self.anchor
-        kl = 0.5 * np.einsum("ki,kij,kj->k", away, self._fisher_now, away)
+        kl = 0.5 * ordered_dot(away, ordered_dot(self._fisher_now, away[:, None, :]))  # row by row, whatever K
         outside = kl > delta
         if not outside.any():
             return step
         pulled = self.anchor + np.sqrt(delta / np.where(outside, kl, 1.0))[:, None] * away - self.theta
         return np.where(outside[:, None], pulled, step)  # inside: Δθ itself, not its round trip through θ_a
 
+    def _limits_step(self) -> bool:
+        return self._bounded
+
     def reinforce(self, r, move: bool = True) -> None:
         super().reinforce(r, move)
-        if self.hparams["trust_kl"] > 0.0:  # θ_a ← θ every N steps
+        if self._bounded:  # θ_a ← θ every N steps
             renew = (self.steps % self.hparams["trust_window"]) == 0
             self.anchor = np.where(renew[:, None], self.theta, self.anchor)
 

@@ -137,5 +137,9 @@ class GPOMDP(LearnerBase):
         installed, a large θ, one baseline number per trial, the paper's unlimited step, and the shapes
         the kernel indexes without bounds checks."""
         return (self.theta.shape[1] >= compiled.COMPILED_FROM and compiled.available()
-                and baseline_used.shape == (self.n_trials, 1) and type(self).limit_step is GPOMDP.limit_step
-                and "limit_step" not in vars(self) and eligibility.shape == self.theta.shape == self.trace.shape)
+                and baseline_used.shape == (self.n_trials, 1) and not self._limits_step()
+                and eligibility.shape == self.theta.shape == self.trace.shape)
+
+    def _limits_step(self) -> bool:
+        """Whether ``limit_step`` may change a step (then the fused kernel, which applies it whole, is not used)."""
+        return type(self).limit_step is not GPOMDP.limit_step or "limit_step" in vars(self)

@@ -74,8 +74,20 @@ def learner_class(name: str) -> type:
 def identity_hparams(name: str, hparams: Mapping[str, Any]) -> dict[str, Any]:
     """``hparams`` of learner ``name`` without its neutral options (``number(neutral=True)``) that are at
     their defaults: what identifies a run, the same before and after such an option was added."""
-    neutral = {f.name: f.default for f in fields(learner_class(name).Hparams) if f.metadata.get("neutral")}
-    return {k: v for k, v in hparams.items() if not (k in neutral and v == neutral[k])}
+    try:
+        declared = fields(learner_class(name).Hparams)
+    except (KeyError, ValueError):  # an unknown learner: nothing to drop, its own check names it
+        return dict(hparams) if isinstance(hparams, Mapping) else hparams
+    if not isinstance(hparams, Mapping):
+        return hparams
+    defaults = {f.name: f.default for f in declared}
+    neutral = {f.name: f.metadata["neutral"] for f in declared if f.metadata.get("neutral")}
+
+    def at_default(key):
+        return hparams.get(key, defaults[key]) == defaults[key]
+
+    return {k: v for k, v in hparams.items()
+            if not (k in neutral and at_default(k) and (neutral[k] is True or at_default(neutral[k])))}
 
 
 def default_hparams(name: str, task_defaults: Mapping[str, Mapping[str, Any]] | None = None) -> dict[str, Any]:

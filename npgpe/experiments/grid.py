@@ -7,7 +7,6 @@ completed by the defaults (``cell_id``), so a sweep started again reruns only th
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import itertools
 import json
@@ -269,8 +268,7 @@ def canonical(config: RunConfig) -> dict[str, Any]:
 
     resolved = resolved_config(config.to_json())
     resolved.pop("workers")
-    with contextlib.suppress(KeyError):  # a neutral option at its default is no part of the identity
-        resolved["hparams"] = identity_hparams(config.learner, resolved["hparams"])
+    resolved["hparams"] = identity_hparams(config.learner, resolved["hparams"])  # neutral options at defaults out
     return resolved
 
 

@@ -140,13 +140,18 @@ def test_non_finite_reward_raises_diverged_error_naming_learner_and_trial(name):
 
 # ----------------------------------------------------------------------------- batching and state
 
-@pytest.mark.parametrize("name", NAMES)
+#: beside each learner's defaults, NPG(u) with a trust region that binds in some trials and steps, not others
+BATCHED = [(name, {}) for name in NAMES] + [("npg-u", {"trust_kl": 0.02, "trust_window": 50, "alpha": 0.05})]
+
+
+@pytest.mark.parametrize("name, extra", BATCHED, ids=[n + ("-trust" if e else "") for n, e in BATCHED])
 @pytest.mark.parametrize("task", ["lqr", "crawler"])
-def test_batched_trials_equal_single_trial_runs_bit_for_bit(name, task):
+def test_batched_trials_equal_single_trial_runs_bit_for_bit(name, extra, task):
     seeds = [11, 12, 13]
     controller = controller_for(task)
-    batched = make_learner(name, controller, generators(seeds), task_defaults=tasks.get(task).learner_defaults)
-    singles = [make_learner(name, controller, generators([seed]), task_defaults=tasks.get(task).learner_defaults) for seed in seeds]
+    defaults = tasks.get(task).learner_defaults
+    batched = make_learner(name, controller, generators(seeds), task_defaults=defaults, **extra)
+    singles = [make_learner(name, controller, generators([seed]), task_defaults=defaults, **extra) for seed in seeds]
     if task == "lqr":
         run_lqr(batched, generators([21, 22, 23]), 400)
         for single, env_seed in zip(singles, [21, 22, 23]):
@@ -252,9 +257,14 @@ def test_the_trust_region_keeps_theta_within_delta_of_its_anchor_and_is_off_at_z
         return make_learner("npg-u", controller_for("lqr"), generators(range(4)),
                             task_defaults=tasks.get("lqr").learner_defaults, alpha=0.05, fisher_rate=0.01, **extra)
 
+    import types
+
+    from npgpe.algorithms.gpomdp import GPOMDP
+
     delta, window = 0.02, 50
     bounded, free = lqr_learner(trust_kl=delta, trust_window=window), lqr_learner()
     unbounded, never_binding = lqr_learner(trust_kl=0.0), lqr_learner(trust_kl=1e12)
+    free.limit_step = types.MethodType(GPOMDP.limit_step, free)  # the paper's step, whatever NPGU's does
     env = [generators(range(100, 104)) for _ in range(4)]
     s = np.zeros((4, 4))
     ridge = bounded.hparams["fisher_ridge"] * np.eye(bounded.theta.shape[1])
@@ -282,6 +292,23 @@ def test_the_trust_region_keeps_theta_within_delta_of_its_anchor_and_is_off_at_z
     np.testing.assert_array_equal(unbounded.theta, free.theta)
     np.testing.assert_array_equal(never_binding.theta, free.theta)  # a bound that never binds changes no bit
     assert not np.array_equal(bounded.theta, free.theta)
+
+
+def test_an_unbounded_npg_u_keeps_the_state_it_had_before_the_trust_region():
+    """δ = 0: no anchor in the state, so checkpoints written before the option existed load and continue;
+    δ > 0: the anchor is state."""
+    def state_keys(**extra):
+        learner = make_learner("npg-u", controller_for("lqr"), generators([1]),
+                               task_defaults=tasks.get("lqr").learner_defaults, **extra)
+        return learner, set(learner.state_dict())
+
+    learner, keys = state_keys()
+    assert keys == {"theta", "steps", "trace", "eligibility", "has_eligibility", "fisher"} | {
+        k for k in keys if k.startswith("baseline/")}
+    old = {k: v for k, v in learner.state_dict().items()}  # what an older checkpoint holds
+    fresh, _ = state_keys()
+    fresh.load_state_dict(old)
+    assert "anchor" in state_keys(trust_kl=0.1)[1]
 
 
 def test_the_trust_region_resumes_from_its_state_bit_for_bit():

@@ -194,6 +194,9 @@ def test_a_neutral_option_at_its_default_is_no_part_of_a_cells_identity():
     bounded = sweep.make_config(task="crawler", learner="npg-u", steps=100, seed=3,
                                 hparams={"alpha": 0.1, "trust_kl": 0.5})
     assert sweep.cell_id(bounded) != before
+    # trust_window is neutral only while the region is off: with δ > 0 it is part of the identity
+    assert "trust_window" in sweep.canonical(bounded)["hparams"]
+    assert "trust_window" not in sweep.canonical(explicit)["hparams"]
 
 
 def test_random_samples_are_shared_by_learners_and_in_range():

@@ -274,18 +274,24 @@ def test_sac_in_sbx_is_its_own_cell_beside_sb3s(tmp_path):
     assert done.returncode == 0, done.stderr
     cell = out / "cells" / f"lqr-sac-sbx-seed{bench.HELD_OUT_SEED}-150"
     result = json.loads((cell / "result.json").read_text())
-    assert result["implementation"] == "sbx" and result["learner"] == "sac" and result["trials"] == 2
+    assert result["implementation"] == "sbx" and result["learner"] == "sac-sbx" and result["trials"] == 2
     assert all(np.isfinite(result["final_average_reward_per_trial"]))
     stamp = (cell / "result.json").stat().st_mtime_ns
     assert _sac_bench(out, "sbx").returncode == 0 and (cell / "result.json").stat().st_mtime_ns == stamp
     assert _sac_bench(out, "sb3").returncode == 0
     theirs = json.loads((out / "cells" / f"lqr-sac-seed{bench.HELD_OUT_SEED}-150" / "result.json").read_text())
-    assert theirs["implementation"] == "sb3"
+    assert theirs["implementation"] == "sb3" and theirs["learner"] == "sac"
+    from npgpe.cli import main
+
+    doc = tmp_path / "LEADERBOARD.md"  # both in one report, each its own row
+    assert main(["bench", "--report", str(out), "--doc", str(doc), "--reps", "50"]) == 0
+    text = doc.read_text()
+    assert "| sac |" in text and "| sac-sbx |" in text
 
 
 def test_sbx_without_a_bench_is_a_one_line_error(tmp_path):
     done = subprocess.run([sys.executable, str(ROOT / "tools" / "sb3_baselines.py"), "--tasks", "lqr", "--algos",
                            "sac", "--steps", "150", "--implementation", "sbx", "--json", str(tmp_path / "x.json")],
                           cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert done.returncode == 2 and done.stderr.count("\n") == 1 and "implementation" in done.stderr, done.stderr
+    assert done.returncode == 2 and done.stderr.count("\n") == 1 and "--bench or --tune" in done.stderr, done.stderr
     assert not (tmp_path / "x.json").exists()

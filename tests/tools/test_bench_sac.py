@@ -61,3 +61,20 @@ def test_agreement_summary_is_welchs_t_and_the_median_rates():
         assert summary[key]["welch_t_sbx_minus_sb3"] == pytest.approx(stats.ttest_ind(b, a, equal_var=False).statistic)
         assert summary[key]["sbx"]["se"] == pytest.approx(np.std(b, ddof=1) / np.sqrt(5))
     assert summary["median_steps_per_second"] == {"sb3": 32.0, "sbx": 52.0, "sbx_over_sb3": 52.0 / 32.0}
+
+
+@pytest.mark.parametrize("content, says", [
+    ("[]", "not an agreement check"),
+    ('{"settings": {}, "runs": [{"k": 0}]}', "not an agreement check"),
+    ("{oops", "not a JSON file"),
+    ('{"settings": {"task": "crawler", "runs": 5, "steps": 20000, "learning_rate": 0.0003}, "runs": []}',
+     "other settings"),
+])
+def test_agree_keeps_a_file_it_cannot_resume_and_says_so_in_one_line(tmp_path, content, says):
+    out = tmp_path / "agree.json"
+    out.write_text(content)
+    done = subprocess.run([sys.executable, str(ROOT / "tools" / "bench_sac.py"), "--agree", "--runs", "3",
+                           "--steps", "500", "--out-json", str(out)], cwd=ROOT, capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 2 and done.stderr.count("\n") == 1 and says in done.stderr, done.stderr
+    assert out.read_text() == content
