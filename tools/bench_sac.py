@@ -89,27 +89,28 @@ def agree_run(implementation: str, task: str, k: int, runs: int, steps: int, lea
             "steps_per_second": steps / run["train_seconds"]}
 
 
-def _python(call: str) -> dict:
-    """``call`` (an expression of this module) in a fresh process with one thread for every library."""
-    env = {**os.environ, "XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1",
+def _python(call: str, implementation: str) -> dict:
+    """``call`` (an expression of this module) in a fresh process with one thread for every library, its
+    JSON result; a failure is one line naming ``implementation``."""
+    import sb3_baselines
+
+    env = {**os.environ, "XLA_FLAGS": sb3_baselines.XLA_ONE_THREAD,
            "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     code = (f"import json, sys; sys.path.insert(0, {str(ROOT / 'tools')!r}); import bench_sac; "
             f"print(json.dumps(bench_sac.{call}))")
-    return subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True)
+    done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True)
+    if done.returncode != 0:
+        raise RuntimeError(f"{implementation}: {done.stderr.strip().splitlines()[-1] if done.stderr.strip() else 'failed'}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
 
 
 def _child(implementation: str, task: str, steps: int, warmup: int, seed: int) -> dict:
-    done = _python(f"one_run({implementation!r}, {task!r}, {steps}, {warmup}, {seed})")
-    if done.returncode != 0:
-        raise RuntimeError(f"{implementation}: {done.stderr.strip().splitlines()[-1] if done.stderr.strip() else 'failed'}")
-    return json.loads(done.stdout.strip().splitlines()[-1])
+    return _python(f"one_run({implementation!r}, {task!r}, {steps}, {warmup}, {seed})", implementation)
 
 
 def _agree_child(implementation: str, task: str, k: int, runs: int, steps: int, learning_rate: float) -> dict:
-    done = _python(f"agree_run({implementation!r}, {task!r}, {k}, {runs}, {steps}, {learning_rate!r})")
-    if done.returncode != 0:
-        raise RuntimeError(f"{implementation}: {done.stderr.strip().splitlines()[-1] if done.stderr.strip() else 'failed'}")
-    return json.loads(done.stdout.strip().splitlines()[-1])
+    return _python(f"agree_run({implementation!r}, {task!r}, {k}, {runs}, {steps}, {learning_rate!r})",
+                   implementation)
 
 
 def welch_t(a: list[float], b: list[float]) -> float:

@@ -116,9 +116,9 @@ class NPGU(ControlExploration, GPOMDP):
         ½(θ − θ_a)ᵀF_t(θ − θ_a) ≤ δ, unchanged inside the region. With κ > 0, F_t is the Fisher of the
         last ~1/κ steps' policies, so this is about the KL between the anchor's policy and the new one to
         second order. The floor on D's diagonal (``min_std``), applied after, may leave θ just outside."""
-        delta = self.hparams["trust_kl"]
         if not self._bounded:
             return step
+        delta = self.hparams["trust_kl"]
         away = self.theta + step - self.anchor
         kl = 0.5 * ordered_dot(away, ordered_dot(self._fisher_now, away[:, None, :]))  # row by row, whatever K
         outside = kl > delta

@@ -74,12 +74,12 @@ def learner_class(name: str) -> type:
 def identity_hparams(name: str, hparams: Mapping[str, Any]) -> dict[str, Any]:
     """``hparams`` of learner ``name`` without its neutral options (``number(neutral=True)``) that are at
     their defaults: what identifies a run, the same before and after such an option was added."""
+    if not isinstance(hparams, Mapping):  # malformed: left to the config's own check
+        return hparams
     try:
         declared = fields(learner_class(name).Hparams)
     except (KeyError, ValueError):  # an unknown learner: nothing to drop, its own check names it
-        return dict(hparams) if isinstance(hparams, Mapping) else hparams
-    if not isinstance(hparams, Mapping):
-        return hparams
+        return dict(hparams)
     defaults = {f.name: f.default for f in declared}
     neutral = {f.name: f.metadata["neutral"] for f in declared if f.metadata.get("neutral")}
 

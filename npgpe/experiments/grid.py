@@ -262,9 +262,8 @@ def make_config(**fields) -> RunConfig:
 def canonical(config: RunConfig) -> dict[str, Any]:
     """The config completed by its defaults (hyper-parameters and task options), ``workers`` left out:
     the numbers depend on nothing else (the same seed gives the same bytes for any worker count)."""
-    from npgpe.training.api import resolved_config
-
     from npgpe.algorithms.registry import identity_hparams
+    from npgpe.training.api import resolved_config
 
     resolved = resolved_config(config.to_json())
     resolved.pop("workers")
