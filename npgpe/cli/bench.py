@@ -20,7 +20,8 @@ def add_parser(commands) -> None:
     parser.add_argument("--seeds", type=positive_int, help="runs per method, task and budget (held-out seeds)")
     parser.add_argument("--out", type=Path, help="bench directory (results.csv, cells/)")
     parser.add_argument("--hparams", type=Path, metavar="FILE.json",
-                       help="the tuned hyper-parameter table (default docs/results/leaderboard_hparams.json)")
+                       help="the tuned hyper-parameter table (default docs/results/leaderboard_hparams.json); "
+                            "with --tune: tune the step alone around its choices (the reduced grid)")
     parser.add_argument("--address", metavar="auto|HOST:PORT", help="join this Ray cluster (default: a local Ray)")
     parser.add_argument("--num-cpus", type=positive_int, default=None, help="CPUs of the local Ray")
     parser.add_argument("--retries", type=non_negative_int, default=2)
@@ -70,10 +71,9 @@ def run(args) -> int:
                if value is None]
     if missing:
         raise UsageError(f"bench: {', '.join(missing)} required (or --report DIR)")
-    if args.tune and args.hparams is not None:
-        raise UsageError("bench: --tune centres its grid on the registered defaults; it takes no --hparams")
     try:
-        run = bench.tune if args.tune else functools.partial(bench.run_bench, hparams_file=args.hparams)
+        run = (functools.partial(bench.tune, around=args.hparams) if args.tune
+               else functools.partial(bench.run_bench, hparams_file=args.hparams))
         report = run(args.tasks, args.methods, args.budget, args.seeds, args.out, address=args.address,
                      num_cpus=args.num_cpus, retries=args.retries, progress=not args.quiet and sys.stderr.isatty())
     except ValueError as error:

@@ -163,9 +163,10 @@ def _write_invocation(out: Path, previous, report, chosen_tasks, chosen, chosen_
 
 
 # ----------------------------------------------------------------------------- the equal-budget tuning
-def tuning_grid(method: str, task: str) -> list[dict[str, Any]]:
-    """The nine initial tuning points of ``method`` on ``task`` (``npgpe.experiments.tuning.grid``)."""
-    return tuning.grid(method, task)
+def tuning_grid(method: str, task: str, around: dict[str, Any] | None = None) -> list[dict[str, Any]]:
+    """The initial tuning points of ``method`` on ``task`` (``npgpe.experiments.tuning.grid``): the nine of
+    the 3 × 3 grid, or the reduced grid's three around ``around``, the method's values chosen at another budget."""
+    return tuning.grid(method, task, around)
 
 
 def tuning_score(task: str) -> str:
@@ -199,19 +200,24 @@ def _row_scores(row: dict[str, Any], score: str, out: Path | None) -> list[float
 
 
 def choose(rows: list[dict[str, Any]], budget: int, trials: int, out: str | os.PathLike | None = None,
-           rounds_left: bool = False) -> dict[str, Any]:
+           rounds_left: bool = False, around: dict[str, dict[str, dict[str, Any]]] | None = None,
+           around_source: str | None = None) -> dict[str, Any]:
     """The hyper-parameter table (``--hparams``' format) from a tuning's rows: for each task and method the
     eligible point (done, not diverged) with the highest lower quartile of its trials' scores
     (``npgpe.experiments.tuning.select``; per-trial scores read from ``out``'s run directories); a method
     with no eligible point keeps its registered defaults, and the table says so. Each entry marks its
-    axes interior / edge; ``rounds_left`` says whether an ``edge`` may still be extended."""
+    axes interior / edge; ``rounds_left`` says whether an ``edge`` may still be extended. ``around`` (task →
+    method → values, read from ``around_source``): the tuning ran the reduced grid around those values
+    (``npgpe.experiments.tuning.plan``), and each entry marks the axis it held ``held``."""
     out = Path(out) if out is not None else None
     table: dict[str, dict[str, Any]] = {}
     groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for row in rows:
         groups.setdefault((row["task"], row["learner"]), []).append(row)
     for (task, method), members in groups.items():
-        swept = [axis.key for axis in tuning.axes(method, task)]
+        centre = None if around is None else around.get(task, {}).get(method, {})
+        tuned, held = tuning.plan(method, task, centre)
+        swept = [axis.key for axis in tuned] + list(held)
         score = tuning_score(task)
 
         def point(row):  # the row's grid point: its swept values, out of all its hyper-parameters
@@ -226,11 +232,11 @@ def choose(rows: list[dict[str, Any]], budget: int, trials: int, out: str | os.P
         if chosen is not None:
             best = members[chosen]
             value = tuning.lower_quartiles(candidates)[chosen]
-            _, status = tuning.extension(method, task, point(best), [point(r) for r in members])
+            _, status = tuning.extension(method, task, point(best), [point(r) for r in members], centre)
             entry = {"hparams": point(best), f"tuning_{score}_lower_quartile": value,
                      "tuning_final_average_reward": float(best["final_average_reward"]),
-                     "axes": {k: (v if v != "edge" else ("edge" if rounds_left else "edge: rounds"))
-                              for k, v in status.items()},
+                     "axes": {**{k: (v if v != "edge" else ("edge" if rounds_left else "edge: rounds"))
+                                 for k, v in status.items()}, **{k: "held" for k in held}},
                      "source": f"npgpe bench --tune: the best lower quartile of the {score} score over "
                                f"{trials} trials, of {len(members)} grid points x {budget} steps on seed {TUNING_SEED}"}
         else:
@@ -239,8 +245,12 @@ def choose(rows: list[dict[str, Any]], budget: int, trials: int, out: str | os.P
         entry["grid"] = {tuning.point_key(point(r)): (float(r[f"{score}_average_reward"]) if r["status"] == "done"
                                                       else None) for r in members}
         table.setdefault(task, {})[method] = entry
+    shape = ("a 3 x 3 grid" if around is None else
+             f"the reduced grid (the step axis alone, 3 points around the choice in {around_source}, the other "
+             "axis held at it)")
+    meta = {} if around is None else {"around": around_source}
     return {"description": "Hyper-parameters of the leaderboard's methods per task, chosen by `npgpe bench --tune` "
-                           "(docs/LEADERBOARD.md, 'Tuning'): every method had the same rule, a 3 x 3 grid and "
+                           f"(docs/LEADERBOARD.md, 'Tuning'): every method had the same rule, {shape} and "
                            f"{tuning.ROUNDS} extension rounds, {trials} trials x {budget} agent steps per point on "
                            f"the tuning seed {TUNING_SEED}, the choice the best lower quartile of the trials' score "
                            "(final average reward on a continuing task, greedy return on an episodic one); "
@@ -248,14 +258,15 @@ def choose(rows: list[dict[str, Any]], budget: int, trials: int, out: str | os.P
             "tuning": {"seed": TUNING_SEED, "budget": budget, "trials": trials, "step_factors": list(STEP_FACTORS),
                        "std_factors": list(STD_FACTORS), "episode_lengths": list(EPISODE_LENGTHS),
                        "tuned_step": TUNED_STEP, "exploration": tuning.EXPLORATION, "rounds": tuning.ROUNDS,
-                       "quantile": tuning.QUANTILE},
+                       "quantile": tuning.QUANTILE, **meta},
             "tasks": table}
 
 
 def tune(task_names: str, methods: str, budget: str, trials: int, out: str | os.PathLike, *,
-         address: str | None = None, num_cpus: int | None = None, retries: int = 2,
-         progress: bool = False) -> dict[str, Any]:
-    """Run the tuning's missing cells into ``out``, the 3 × 3 grids and then up to ``tuning.ROUNDS``
+         around: str | os.PathLike | None = None, address: str | None = None, num_cpus: int | None = None,
+         retries: int = 2, progress: bool = False) -> dict[str, Any]:
+    """Run the tuning's missing cells into ``out``, the 3 × 3 grids (with ``around``, a table of choices at
+    another budget as ``--hparams`` reads it: the reduced grids around them) and then up to ``tuning.ROUNDS``
     extension rounds (each from the choices so far; a rerun recomputes them from the finished cells and
     reruns nothing), and write the chosen table to ``out/hparams.json`` once every cell is done
     (``npgpe bench --hparams out/hparams.json`` then uses it); ValueError on bad input, before anything
@@ -265,7 +276,13 @@ def tune(task_names: str, methods: str, budget: str, trials: int, out: str | os.
     budgets = parse_budgets(budget)
     if len(budgets) != 1:
         raise ValueError(f"--tune takes one --budget (the budget the choice is for), got {budget!r}")
-    points = {(task, method): tuning_grid(method, task) for task in chosen_tasks for method in chosen}
+    centres = load_hparams(around) if around is not None else None
+
+    def centre(task, method):  # a method the table leaves out: the reduced grid around its defaults
+        return None if centres is None else centres.get(task, {}).get(method, {})
+
+    points = {(task, method): tuning_grid(method, task, centre(task, method))
+              for task in chosen_tasks for method in chosen}
     configs = tune_cells(chosen_tasks, chosen, budgets[0], trials, points)
     sweep.validate_cells(configs)
     sweep.prepare_out(Path(out))
@@ -277,12 +294,13 @@ def tune(task_names: str, methods: str, budget: str, trials: int, out: str | os.
                                      swept_keys=keys, progress=progress)
             if report["failed"]:
                 break
-            table = choose(report["rows"], budgets[0], trials, out, rounds_left=round_ < tuning.ROUNDS)
+            table = choose(report["rows"], budgets[0], trials, out, rounds_left=round_ < tuning.ROUNDS,
+                           around=centres, around_source=None if around is None else str(around))
             added = 0
             for (task, method), tried in points.items():
                 best = table["tasks"][task][method]["hparams"]
                 if best and round_ < tuning.ROUNDS:
-                    new, _ = tuning.extension(method, task, best, tried)
+                    new, _ = tuning.extension(method, task, best, tried, centre(task, method))
                     tried.extend(new)
                     added += len(new)
             if not added:

@@ -27,13 +27,19 @@ same cost): after each round, along every axis on which the current best point l
 beyond the axis' stated bound. Each axis of a choice is then marked ``interior`` (both neighbours
 evaluated and not better), ``edge: bound`` (a neighbour is beyond the bound) or ``edge: rounds``
 (the rounds ran out).
+
+**The reduced grid** (``around``: a method's choice at another budget, e.g. the 20 000-step table for
+the 100 000-step tuning, where a point costs five times as much): the step axis alone, on its three
+lattice points around the chosen step, the other axis held at its choice; the same extension rounds
+along the step axis. The same for every method: the step is the parameter whose best value moves with
+the horizon (docs/HORIZON.md).
 """
 
 from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -123,10 +129,41 @@ def axes(method: str, task: str) -> list[Axis]:
     return [step, Axis(key, base, 2.0, 2, 16 * base, integer=True)]
 
 
-def grid(method: str, task: str) -> list[dict[str, Any]]:
-    """The nine initial points, the first axis varying slowest (the fifth point is the defaults)."""
-    first, second = axes(method, task)
-    return [{first.key: a, second.key: b} for a in first.values for b in second.values]
+def step_key(method: str) -> str:
+    """The step-size parameter of ``method``: α for the paper's online learners, :data:`TUNED_STEP` else."""
+    return TUNED_STEP.get(method, "alpha")
+
+
+def plan(method: str, task: str, around: dict[str, Any] | None = None) -> tuple[list[Axis], dict[str, Any]]:
+    """The axes tuned and the values held. Without ``around``: both axes of :func:`axes`, nothing held.
+    With ``around`` (the method's values chosen at another budget; a value it lacks is the default): the
+    reduced grid, the step axis on the lattice points k − 1, k, k + 1 of the chosen step, the other axis
+    held at its chosen value."""
+    both = axes(method, task)
+    if around is None:
+        return both, {}
+    for axis in both:
+        value = around.get(axis.key, axis.centre)
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not axis.low <= value <= axis.high:
+            raise ValueError(f"{method} on {task}: {axis.key} = {value!r} is not a number within the tuning's "
+                             f"bounds [{axis.low:.4g}, {axis.high:.4g}]")
+    key = step_key(method)
+    step = next(axis for axis in both if axis.key == key)
+    held = {axis.key: around.get(axis.key, axis.centre) for axis in both if axis.key != key}
+    chosen = around.get(key, step.centre)
+    k = step.index(chosen)
+    centred = replace(step, steps=(k - 1, k, k + 1)) if k is not None else replace(step, centre=float(chosen))
+    return [centred], held
+
+
+def grid(method: str, task: str, around: dict[str, Any] | None = None) -> list[dict[str, Any]]:
+    """The initial points, the first axis varying slowest: the nine of the 3 × 3 grid (the fifth is the
+    defaults), or the reduced grid's three around ``around`` (:func:`plan`); none beyond a bound."""
+    tuned, held = plan(method, task, around)
+    points = [dict(held)]
+    for axis in tuned:
+        points = [{**p, axis.key: v} for p in points for v in axis.values if axis.low <= v <= axis.high]
+    return points
 
 
 def point_key(point: dict[str, Any]) -> str:
@@ -137,9 +174,10 @@ def _same(a, b) -> bool:
     return math.isclose(float(a), float(b), rel_tol=1e-3)
 
 
-def extension(method: str, task: str, best: dict[str, Any], tried: list[dict[str, Any]]) -> tuple[list, dict]:
-    """:func:`extend` on the axes of ``method`` on ``task``."""
-    return extend(axes(method, task), best, tried)
+def extension(method: str, task: str, best: dict[str, Any], tried: list[dict[str, Any]],
+              around: dict[str, Any] | None = None) -> tuple[list, dict]:
+    """:func:`extend` on the tuned axes of ``method`` on ``task`` (:func:`plan`)."""
+    return extend(plan(method, task, around)[0], best, tried)
 
 
 def extend(grid_axes: list[Axis], best: dict[str, Any], tried: list[dict[str, Any]]) -> tuple[list, dict]:

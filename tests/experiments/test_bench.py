@@ -8,6 +8,7 @@ from __future__ import annotations
 import csv
 import json
 import logging
+import math
 import re
 from pathlib import Path
 
@@ -219,6 +220,30 @@ def test_tune_writes_the_table_the_bench_reads(local_ray, tmp_path, capsys):
     assert json.loads((out / bench.TUNE_FILE).read_text()) == table
 
 
+@pytest.mark.heavy
+def test_tune_around_a_table_runs_the_reduced_grid(local_ray, tmp_path, capsys):
+    """``--tune --hparams T``: the step alone around T's choice, the exploration held at it, and the same
+    extension rounds along the step: every row holds T's σ₀, the rows' α are lattice neighbours."""
+    chosen = {"init_std": 1.0, "alpha": 0.006325}
+    around = tmp_path / "t.json"
+    around.write_text(json.dumps({"tasks": {"lqr": {"npg-w": {"hparams": chosen}}}}))
+    out = tmp_path / "tune"
+    argv = ["bench", "--tune", "--tasks", "lqr", "--methods", "npg-w", "--budget", "300", "--seeds", "2",
+            "--hparams", str(around), "--out", str(out), "--quiet"]
+    assert main(argv) == 0
+    rows = _rows(out)
+    assert {float(r["init_std"]) for r in rows} == {1.0}
+    alphas = sorted(float(r["alpha"]) for r in rows)
+    assert {0.002, 0.006325, 0.02} <= set(alphas)
+    assert 3 <= len(alphas) <= 3 + bench.tuning.ROUNDS
+    lattice = [float(f"{0.006325 * 10 ** (k / 2):.4g}") for k in range(-6, 7)]
+    assert all(any(math.isclose(a, v, rel_tol=1e-3) for v in lattice) for a in alphas)
+    table = json.loads((out / bench.TUNE_FILE).read_text())
+    entry = table["tasks"]["lqr"]["npg-w"]
+    assert entry["hparams"]["init_std"] == 1.0 and entry["axes"]["init_std"] == "held"
+    assert entry["axes"]["alpha"] in ("interior", "edge: rounds") and table["tuning"]["around"] == str(around)
+
+
 def test_all_methods_and_seed_ranges():
     from npgpe.algorithms import learner_names
 
@@ -244,7 +269,7 @@ def test_all_methods_and_seed_ranges():
     (["--report", "DIR"], "no bench results"),
     (["--tune", "--tasks", "lqr", "--methods", "npg-w", "--budget", "500,1000", "--seeds", "2"], "one --budget"),
     (["--tune", "--tasks", "lqr", "--methods", "npg-w", "--budget", "500", "--seeds", "2", "--hparams", "t.json"],
-     "--hparams"),
+     "t.json"),
     (["--report", "DIR", "--tune"], "--tune"),
 ])
 def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, argv, named):

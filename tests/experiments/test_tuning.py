@@ -3,6 +3,7 @@ scores, each against what the rule says, worked out by hand."""
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -78,7 +79,6 @@ def test_choose_reads_each_trial_from_its_run_and_a_trial_without_a_score_is_the
     trial of the tuning (−5 here), so its lower quartile is −5 + ¾ (5 + 5) = 2.5 and it wins over the
     points whose trials all score 1, and over the one whose mean (2) is higher than theirs but whose
     two worst trials are −5."""
-    import json
 
     grid = bench.tuning_grid("npg-w", "lqr")
     per_trial = {4: [5.0, 5.0, 5.0, math.nan], 0: [9.0, 9.0, -5.0, -5.0]}
@@ -109,3 +109,48 @@ def test_an_integer_axis_stays_on_its_lattice():
     best = {"init_std": 0.5, "population": 9}
     new, status = tuning.extension("cma-es", "halfcheetah", best, bench.tuning_grid("cma-es", "halfcheetah"))
     assert new == [{"init_std": 0.5, "population": 4}] and status == {"init_std": "interior", "population": "edge"}
+
+
+def test_the_reduced_grid_tunes_the_step_alone_around_a_choice():
+    """Around a choice made at another budget: three lattice points of the step (the same lattice as the
+    3 × 3 grid's, so 0.006325's neighbours are 0.002 and 0.02), the other axis held at its choice."""
+    chosen = {"init_std": 1.0, "alpha": 0.006325}
+    assert bench.tuning_grid("npg-w", "lqr", chosen) == [{"init_std": 1.0, "alpha": a} for a in (0.002, 0.006325, 0.02)]
+    # an episodic method on a continuing task: H held, its step tuned
+    step = tuning.TUNED_STEP["ars"]
+    default = default_hparams("ars", "lqr")[step]
+    points = bench.tuning_grid("ars", "lqr", {"horizon": 400, step: default})
+    assert [p["horizon"] for p in points] == [400] * 3
+    assert [p[step] for p in points] == pytest.approx([default * 10 ** -0.5, default, default * 10 ** 0.5], rel=1e-3)
+    # on the suite the step is the first axis and the exploration (here λ) is held
+    points = bench.tuning_grid("cma-es", "halfcheetah", {"init_std": 0.5, "population": 34})
+    assert {p["population"] for p in points} == {34} and len(points) == 3
+    # a method the table leaves out: the reduced grid around its defaults (the 3 × 3 grid's middle column)
+    assert bench.tuning_grid("npg-w", "lqr", {}) == bench.tuning_grid("npg-w", "lqr")[3:6]
+
+
+def test_the_reduced_grid_extends_along_the_step_and_refuses_values_beyond_the_bounds():
+    chosen = {"init_std": 1.0, "alpha": 0.006325}
+    tried = bench.tuning_grid("npg-w", "lqr", chosen)
+    top = {"init_std": 1.0, "alpha": 0.02}
+    new, status = tuning.extension("npg-w", "lqr", top, tried, chosen)
+    assert new == [{"init_std": 1.0, "alpha": 0.06325}] and status == {"alpha": "edge"}
+    new, status = tuning.extension("npg-w", "lqr", chosen, tried, chosen)
+    assert new == [] and status == {"alpha": "interior"}
+    default = default_hparams("npg-w", "lqr")["alpha"]
+    for bad in ({"alpha": -1.0}, {"alpha": default * 1e3}, {"init_std": "wide"}, {"alpha": True}):
+        with pytest.raises(ValueError, match="bounds"):
+            bench.tuning_grid("npg-w", "lqr", bad)
+
+
+def test_choose_around_a_table_marks_the_held_axis_and_keeps_its_value():
+    chosen = {"init_std": 1.0, "alpha": 0.006325}
+    grid = bench.tuning_grid("npg-w", "lqr", chosen)
+    means = [1.0, 3.0, 2.0]
+    rows = [{"task": "lqr", "learner": "npg-w", "status": "done", "diverged": False, "final_average_reward": m,
+             "hparams": json.dumps(p)} for p, m in zip(grid, means)]
+    table = bench.choose(rows, budget=500, trials=1, around={"lqr": {"npg-w": chosen}}, around_source="t.json")
+    entry = table["tasks"]["lqr"]["npg-w"]
+    assert entry["hparams"] == grid[1] and entry["axes"] == {"alpha": "interior", "init_std": "held"}
+    assert table["tuning"]["around"] == "t.json" and "reduced grid" in table["description"]
+    assert "around" not in bench.choose(rows, budget=500, trials=1)["tuning"]
