@@ -3,7 +3,7 @@
     pip install -e ".[baselines]" --extra-index-url https://download.pytorch.org/whl/cpu
     python tools/sb3_baselines.py [--tasks crawler lqr] [--algos ppo sac] [--steps 20000] [--seeds 0 1 ...]
                                   [--hparams KEY=VALUE ...] [--torch-threads 1] [--json PATH] [--record PATH]
-    python tools/sb3_baselines.py --tune DIR [--runs 4] ...      # the learning-rate tuning
+    python tools/sb3_baselines.py --tune DIR [--runs 4] [--reduced] ...      # the learning-rate tuning
     python tools/sb3_baselines.py --bench DIR [--runs 20] [--tuned DIR/hparams.json] ...
     python tools/sb3_baselines.py --bench DIR --implementation sbx ...   # SBX's port (pip install -e ".[sbx]")
     python tools/sb3_baselines.py --score MODEL.zip --tasks crawler --algos ppo [--seeds 0] [--greedy-steps N]
@@ -29,7 +29,8 @@ evaluation stream; the learning curve is the training reward per window of steps
 (``npgpe bench --tune``: nine grid points x 4 runs x the budget on ``npgpe.bench.TUNING_SEED``, then the
 same extension rounds toward an edge, the choice the best lower quartile of the runs' final average
 reward): nine rates a quarter decade apart around SB3's default 3e-4 (3e-5 ... 3e-3), written to
-DIR/hparams.json; ``--bench DIR --tuned TUNE_DIR/hparams.json`` then
+DIR/hparams.json (``--reduced``: three, 9.49e-5, 3e-4 and 9.49e-4, extended in half decades; the table
+says ``reduced``); ``--bench DIR --tuned TUNE_DIR/hparams.json`` then
 runs the held-out cells with it. Both resume: a finished cell is read back, not rerun.
 
 ``--implementation sbx`` runs SBX's SAC or PPO (the JAX port of SB3, the same defaults, one XLA thread per
@@ -282,18 +283,25 @@ def write_bench_spec(out: Path, runs: int, hparams: dict[str, dict[str, dict]], 
 SB3_LEARNING_RATE = 3e-4
 LEARNING_RATES = tuning.Axis("learning_rate", SB3_LEARNING_RATE, 10 ** 0.25, SB3_LEARNING_RATE * 1e-2,
                              SB3_LEARNING_RATE * 1e2, steps=tuple(range(-4, 5)), digits=3)
+#: ``--tune --reduced``, for where nine points cost too much (SAC: ~30 gradient steps per second on one
+#: core): three rates half a decade apart, the even points of the axis above (the same cells), and the same
+#: extension rounds in half-decade steps. Rows tuned so are labelled reduced in the table.
+REDUCED_RATES = tuning.Axis("learning_rate", SB3_LEARNING_RATE, 10 ** 0.5, SB3_LEARNING_RATE * 1e-2,
+                            SB3_LEARNING_RATE * 1e2, digits=3)
 
 
-def learning_rates() -> list[float]:
-    return list(LEARNING_RATES.values)
+def learning_rates(reduced: bool = False) -> list[float]:
+    return list((REDUCED_RATES if reduced else LEARNING_RATES).values)
 
 
 def tune(out: Path, task_names: list[str], algorithms: list[str], steps: int, runs: int, hparams: dict,
-         torch_threads: int, implementation: str = "sb3") -> dict:
+         torch_threads: int, implementation: str = "sb3", reduced: bool = False) -> dict:
     """The learning-rate tuning on the tuning seed (resumable, one cell per grid point), and its table:
     for each task and algorithm the rate with the highest lower quartile of its runs' final average
-    reward after the nine rates and ``tuning.ROUNDS`` extension rounds (the rule of ``npgpe bench
-    --tune``), written to ``out``/hparams.json in ``npgpe bench --hparams``' format."""
+    reward after the nine rates (``reduced``: the three of :data:`REDUCED_RATES`) and ``tuning.ROUNDS``
+    extension rounds (the rule of ``npgpe bench --tune``), written to ``out``/hparams.json in ``npgpe
+    bench --hparams``' format."""
+    axis = REDUCED_RATES if reduced else LEARNING_RATES
     table: dict[str, dict] = {}
     for task in task_names:
         for algorithm in algorithms:
@@ -308,13 +316,13 @@ def tune(out: Path, task_names: list[str], algorithms: list[str], steps: int, ru
                 print(f"{task:>8} {algorithm} learning_rate {rate:<8g}: final {result['final_average_reward']:+.5f}, "
                       f"greedy {result['greedy_average_reward']:+.5f} over {runs} runs", flush=True)
 
-            for rate in learning_rates():
+            for rate in axis.values:
                 run(rate)
             for round_ in range(tuning.ROUNDS + 1):  # npgpe bench --tune's extension, on this one axis
                 rates = list(results)
                 points = [{"scores": results[r]["final_average_reward_per_trial"], "eligible": True} for r in rates]
                 best = rates[tuning.select(points)]
-                missing, status = tuning.extend([LEARNING_RATES], {"learning_rate": best},
+                missing, status = tuning.extend([axis], {"learning_rate": best},
                                                 [{"learning_rate": r} for r in rates])
                 if not missing or round_ == tuning.ROUNDS:
                     break
@@ -326,15 +334,16 @@ def tune(out: Path, task_names: list[str], algorithms: list[str], steps: int, ru
                 "tuning_final_lower_quartile": tuning.lower_quartiles(points)[rates.index(best)],
                 "tuning_final_average_reward": results[best]["final_average_reward"],
                 "axes": {"learning_rate": state},
-                "source": f"tools/sb3_baselines.py --tune --implementation {implementation}: best lower quartile of "
-                          f"the final average reward of {len(results)} learning rates x {runs} runs x {steps} steps "
-                          f"on seed {bench.TUNING_SEED}",
-                "implementation": implementation,
+                "source": f"tools/sb3_baselines.py --tune{' --reduced' if reduced else ''} --implementation "
+                          f"{implementation}: best lower quartile of the final average reward of {len(results)} "
+                          f"learning rates x {runs} runs x {steps} steps on seed {bench.TUNING_SEED}",
+                "implementation": implementation, "reduced": reduced,
                 "grid": {f"{rate:g}": r["final_average_reward"] for rate, r in results.items()}}
     doc = {"description": "Learning rates of Stable-Baselines3's algorithms per task, chosen by "
                           "tools/sb3_baselines.py --tune with the leaderboard's tuning rule (docs/LEADERBOARD.md)",
            "tuning": {"seed": bench.TUNING_SEED, "budget": steps, "trials": runs,
-                      "learning_rates": learning_rates(), "rounds": tuning.ROUNDS, "quantile": tuning.QUANTILE},
+                      "learning_rates": learning_rates(reduced), "reduced": reduced, "rounds": tuning.ROUNDS,
+                      "quantile": tuning.QUANTILE},
            "tasks": _merged(out / bench.TUNE_FILE, "tasks", table)}
     write_json(out / bench.TUNE_FILE, doc)
     return doc
@@ -409,6 +418,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="with --bench: runs per task and algorithm (20); with --tune: runs per grid point (4)")
     parser.add_argument("--tune", type=Path, metavar="DIR",
                         help="tune the learning rate on the leaderboard's tuning seed, into this directory")
+    parser.add_argument("--reduced", action="store_true",
+                        help="with --tune: three learning rates half a decade apart instead of nine (labelled reduced)")
     parser.add_argument("--tuned", type=Path, metavar="FILE",
                         help="with --bench: per-task hyper-parameters from a --tune's hparams.json")
     parser.add_argument("--score", type=Path, metavar="MODEL",
@@ -455,6 +466,9 @@ def main(argv: list[str] | None = None) -> int:
     if (args.bench is not None or args.tune is not None) and (args.record is not None or (args.runs or 1) < 1):
         print("error: --bench and --tune take a positive --runs and no --record", file=sys.stderr)
         return 2
+    if args.reduced and args.tune is None:
+        print("error: --reduced goes with --tune", file=sys.stderr)
+        return 2
     if args.tuned is not None and args.bench is None:
         print("error: --tuned goes with --bench", file=sys.stderr)
         return 2
@@ -473,7 +487,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             with writer_lock.held(args.tune):  # one writer, as for npgpe bench's directories
                 tune(args.tune, args.tasks, args.algos, args.steps, args.runs or 4, hparams, args.torch_threads,
-                     args.implementation)
+                     args.implementation, args.reduced)
         except writer_lock.DirectoryBusy as error:
             print(f"error: {error}", file=sys.stderr)
             return 2

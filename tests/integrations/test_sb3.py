@@ -257,6 +257,27 @@ def test_sb3_learning_rate_tuning_chooses_the_best_cell_and_the_bench_uses_it(tm
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "--tuned" in bad.stderr and "missing.json" in bad.stderr
 
 
+def test_the_reduced_learning_rate_tuning_runs_three_rates_half_a_decade_apart_and_says_so(tmp_path):
+    """--tune --reduced: 9.49e-5, 3e-4 and 9.49e-4 (the nine-point axis' even points, so the same cells),
+    extended in half decades toward an edge; every entry of the table says reduced."""
+    from npgpe.experiments import bench, tuning
+
+    tune_dir = tmp_path / "tune"
+    args = [sys.executable, str(ROOT / "tools" / "sb3_baselines.py"), "--tasks", "lqr", "--algos", "ppo",
+            "--steps", "300", "--runs", "2", "--hparams", "n_steps=64", "batch_size=32", "n_epochs=1"]
+    assert subprocess.run([*args, "--tune", str(tune_dir), "--reduced"], cwd=ROOT, timeout=600).returncode == 0
+    rates = sorted(json.loads((c / "result.json").read_text())["hparams"]["learning_rate"]
+                   for c in (tune_dir / "cells").glob(f"lqr-ppo-lr*-seed{bench.TUNING_SEED}-300"))
+    half_decades = [float(f"{3e-4 * 10 ** (k / 2):.3g}") for k in range(-4, 5)]
+    assert {9.49e-5, 3e-4, 9.49e-4} <= set(rates) and set(rates) <= set(half_decades)
+    assert len(rates) <= 3 + tuning.ROUNDS
+    table = json.loads((tune_dir / "hparams.json").read_text())
+    entry = table["tasks"]["lqr"]["ppo"]
+    assert entry["reduced"] is True and "--reduced" in entry["source"] and entry["hparams"]["learning_rate"] in rates
+    refused = subprocess.run([*args, "--reduced"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert refused.returncode == 2 and "--reduced goes with --tune" in refused.stderr
+
+
 def _sac_bench(out: Path, implementation: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, str(ROOT / "tools" / "sb3_baselines.py"), "--tasks", "lqr", "--algos",
                            "sac", "--steps", "150", "--bench", str(out), "--runs", "2", "--hparams", "learning_starts=50",
