@@ -173,15 +173,25 @@ def main(argv: list[str] | None = None) -> int:
     parser = Parser(description=__doc__.splitlines()[0])
     parser.add_argument("--task", default="crawler")
     parser.add_argument("--steps", type=int, default=1500)
-    parser.add_argument("--warmup", type=int, default=500)
-    parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--warmup", type=int, default=None, help="the speed check's untimed steps (500)")
+    parser.add_argument("--repeats", type=int, default=None, help="the speed check's repeats (3)")
+    parser.add_argument("--seed", type=int, default=None, help="the speed check's first seed (0)")
     parser.add_argument("--out-json", type=Path, required=True)
     parser.add_argument("--agree", action="store_true", help="check that SB3's and SBX's SAC learn alike instead")
-    parser.add_argument("--runs", type=int, default=5, help="with --agree: runs of each implementation")
-    parser.add_argument("--learning-rate", type=float, default=3e-4, help="with --agree: SAC's learning rate")
+    parser.add_argument("--runs", type=int, default=None, help="with --agree: runs of each implementation (5)")
+    parser.add_argument("--learning-rate", type=float, default=None, help="with --agree: SAC's learning rate (3e-4)")
     try:
         args = parser.parse_args(argv)
+        speed, agreement = ("--warmup", "--repeats", "--seed"), ("--runs", "--learning-rate")
+        given = [flag for flag in (speed if args.agree else agreement)
+                 if getattr(args, flag[2:].replace("-", "_")) is not None]
+        if given:  # an option the chosen check does not read is refused, not silently ignored
+            raise ValueError(f"{', '.join(given)}: {'the speed check' if args.agree else '--agree'}'s, not "
+                             f"{'--agree' if args.agree else 'the speed check'}'s")
+        defaults = {"warmup": 500, "repeats": 3, "seed": 0, "runs": 5, "learning_rate": 3e-4}
+        for key, value in defaults.items():
+            if getattr(args, key) is None:
+                setattr(args, key, value)
         if args.agree:
             import math
 

@@ -17,6 +17,7 @@ ROOT = Path(__file__).resolve().parents[2]
     (["--warmup", "50"], "--warmup"),
     (["--steps", "300", "--warmup", "295"], "--warmup"),
     (["--repeats", "0"], "--repeats"),
+    (["--runs", "3"], "--runs"),  # --agree's: refused by the speed check
 ])
 def test_bad_input_is_one_line_and_exit_2(tmp_path, args, says):
     out = tmp_path / "sac.json"
@@ -32,6 +33,8 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, args, says):
     (["--learning-rate", "nan"], "--learning-rate"),
     (["--learning-rate", "-1e-3"], "--learning-rate"),
     (["--task", "nope"], "nope"),
+    (["--seed", "3"], "--seed"),  # read by the speed check only: refused, not ignored
+    (["--warmup", "200", "--repeats", "2"], "--warmup, --repeats"),
 ])
 def test_agree_bad_input_is_one_line_and_exit_2(tmp_path, args, says):
     out = tmp_path / "agree.json"
