@@ -121,11 +121,17 @@ class NACU(ControlExploration, LearnerBase):
         trace = h["lstd_lambda"] * self.critic_trace + features
         matrix = self.critic_matrix + trace[:, :, None] * (features - h["discount"] * next_features)[:, None, :]
         vector = self.critic_vector + trace * self.pending_reward[:, None]
-        ridge = h["critic_ridge"] * np.eye(matrix.shape[1])
-        natural_gradient = np.linalg.solve(matrix + ridge, vector[:, :, None])[:, self.n_state_features:, 0]
-
         steps_since_update = self.steps_since_update + 1
         check = steps_since_update % h["check_interval"] == 0
+        # [v, g̃] = (A + εI)⁻¹b, solved only for the trials that compare or update now (every check_interval
+        # steps): each trial's solve is its own, so the others' rows, never read, are left 0
+        solve = check | (steps_since_update >= h["max_steps_between_updates"])
+        natural_gradient = np.zeros((K, d))
+        if solve.any():
+            rows = slice(None) if solve.all() else np.flatnonzero(solve)
+            ridge = h["critic_ridge"] * np.eye(matrix.shape[1])
+            natural_gradient[rows] = np.linalg.solve(matrix[rows] + ridge,
+                                                     vector[rows][:, :, None])[:, self.n_state_features:, 0]
         norms = np.sqrt(ordered_dot(natural_gradient, natural_gradient) * ordered_dot(self.reference, self.reference))
         cosine = ordered_dot(natural_gradient, self.reference) / np.where(norms > 0, norms, 1.0)
         agree = check & self.has_reference & (norms > 0) & (cosine >= math.cos(math.radians(h["angle_tolerance_deg"])))
