@@ -140,11 +140,13 @@ def test_non_finite_reward_raises_diverged_error_naming_learner_and_trial(name):
 
 # ----------------------------------------------------------------------------- batching and state
 
-#: beside each learner's defaults, NPG(u) with a trust region that binds in some trials and steps, not others
-BATCHED = [(name, {}) for name in NAMES] + [("npg-u", {"trust_kl": 0.02, "trust_window": 50, "alpha": 0.05})]
+#: beside each learner's defaults, NPG(u) with a trust region that binds in some trials and steps, not others,
+#: and NAC(u) forced to update between its checks (its critic is solved only for the trials that need it)
+BATCHED = [(name, {}) for name in NAMES] + [("npg-u", {"trust_kl": 0.02, "trust_window": 50, "alpha": 0.05}),
+                                            ("nac-u", {"max_steps_between_updates": 30})]
 
 
-@pytest.mark.parametrize("name, extra", BATCHED, ids=[n + ("-trust" if e else "") for n, e in BATCHED])
+@pytest.mark.parametrize("name, extra", BATCHED, ids=[n + ({"npg-u": "-trust", "nac-u": "-between-checks"}[n] if e else "") for n, e in BATCHED])
 @pytest.mark.parametrize("task", ["lqr", "crawler"])
 def test_batched_trials_equal_single_trial_runs_bit_for_bit(name, extra, task):
     seeds = [11, 12, 13]
