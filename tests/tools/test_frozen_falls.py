@@ -1,0 +1,80 @@
+"""tools/frozen_falls.py on real crawler runs: its copies are the trial's own trajectory, the held θ is the
+trial's θ at that step (checked against the library's own run to that step), and a held θ stays held."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT / "tools"))
+
+import crawler_falls  # noqa: E402
+import frozen_falls  # noqa: E402
+
+from npgpe.training import Plan, RunConfig, train, train_steps  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def measurement(tmp_path_factory):
+    """A crawler_falls measurement of 2 trials × 1 200 steps, its summary told that trial 1 fell at 800."""
+    out = tmp_path_factory.mktemp("falls") / "m"
+    assert crawler_falls.main(["--learner", "npg-u", "--trials", "2", "--steps", "1200", "--seed", "3", "--window",
+                               "100", "--part-size", "2", "--greedy-steps", "0", "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    summary["falls"] = [{"trial": 1, "fall_window_end_step": 800}]
+    (out / "summary.json").write_text(json.dumps(summary))
+    return out
+
+
+def test_the_copies_repeat_the_trial_and_hold_its_theta_of_that_step(measurement):
+    result = frozen_falls.frozen_falls(measurement, 1, n_copies=2, hold=300)
+    assert result["copies_equal_the_measured_run_before_start"] is True
+    assert result["start"] == 500 and [e["theta_after_step"] for e in result["thetas"]] == [500, 600, 700, 800]
+    assert all(np.shape(e["window_reward"]) == (2, 3) for e in result["thetas"])
+    # θ after 500 steps, from the library's ordinary run of 500 steps (another path): its w part
+    run = train(RunConfig(task="crawler", learner="npg-u", steps=500, trials=2, seed=3, window=100, workers=1,
+                          greedy_steps=0))
+    n = len(run["final_mean_params"][1])
+    assert np.array_equal(np.array(result["thetas"][0]["theta"][:n]), np.asarray(run["final_mean_params"][1]))
+    assert not np.array_equal(result["thetas"][0]["theta"], result["thetas"][3]["theta"])
+
+
+def test_a_held_theta_stays_held_and_each_copy_draws_its_own_noise():
+    plan = Plan.resolve(RunConfig(task="crawler", learner="npg-u", steps=400, trials=3, seed=5, window=100,
+                                  workers=1, greedy_steps=0))
+    chunk = frozen_falls.copies(plan, 2, 3)
+    held = np.repeat(chunk.learner.theta[:1] + 0.25, 3, axis=0)
+    noise = [None] + [np.random.default_rng(seed) for seed in (1, 2)]
+    train_steps(chunk, 0, [frozen_falls.Freeze(200, held, noise)])
+    assert np.array_equal(chunk.learner.theta, held)
+    before, after = chunk.curve.reward[:, :2], chunk.curve.reward[:, 2:]
+    assert np.array_equal(before[0], before[1]) and np.array_equal(before[0], before[2])  # one trajectory
+    assert not np.array_equal(after[0], after[1]) and not np.array_equal(after[1], after[2])
+    alone = frozen_falls.copies(plan, 2, 1)  # the same trial alone: copy 0 of the three
+    train_steps(alone, 0, [frozen_falls.Freeze(200, held[:1], [None])])
+    assert np.array_equal(alone.curve.reward[0], chunk.curve.reward[0])
+
+
+@pytest.mark.parametrize("args, says", [
+    (["--trial", "0"], "trial 0 did not fall"),
+    (["--trial", "1", "--copies", "0"], "--copies"),
+])
+def test_bad_input_is_one_line_and_exit_2(measurement, tmp_path, args, says):
+    out = tmp_path / "frozen.json"
+    done = subprocess.run([sys.executable, str(ROOT / "tools" / "frozen_falls.py"), str(measurement), *args,
+                           "--out", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 2 and done.stderr.count("\n") == 1 and says in done.stderr, done.stderr
+    assert not out.exists()
+
+
+def test_a_missing_measurement_is_one_line_and_exit_2(tmp_path):
+    done = subprocess.run([sys.executable, str(ROOT / "tools" / "frozen_falls.py"), str(tmp_path / "nope"),
+                           "--trial", "1", "--out", str(tmp_path / "f.json")], cwd=ROOT, capture_output=True,
+                          text=True, timeout=300)
+    assert done.returncode == 2 and done.stderr.count("\n") == 1 and "nope" in done.stderr, done.stderr

@@ -1,0 +1,169 @@
+"""A fall with the learning switched off: was it the update, or the robot's state under the exploration noise?
+
+For one fall of a ``tools/crawler_falls.py`` measurement (its config.json and summary.json: trial k, the
+first window below 0.005 m/step ending at step F, windows of w steps), the trial is run again as copies of
+itself: the same generators, so up to step T0 = F − 3w, one window before the reward dropped, every copy
+is the trial's own trajectory, bit for bit (checked against the measurement's window rewards). At T0
+each copy's θ is set to the trial's θ after one of the steps T0, F − 2w, F − w and F (recorded on a
+first run to F) and held there; its exploration noise becomes a stream of its own (copy 0 of each θ
+keeps the trial's). The copies then act with a fixed policy, from the robot's state at T0 (still
+crawling), for ``--hold`` steps. A copy *stops* when one of its windows after T0 falls below 0.005
+m/step. Read per θ:
+
+- θ(T0), the policy that crawled, stops in many noise streams: the fall is an event of the robot's state
+  (the gait's basin is small under this noise), which no bound on the updates can prevent;
+- θ(T0) keeps crawling but θ(F) stops in every stream: the updates took the policy over the edge.
+
+    python tools/frozen_falls.py docs/results/falls/npg-u-2027-k0.01 --trial 85 [--copies 6]
+        [--hold 10000] --out docs/results/falls/frozen-2027-85.json
+
+Each run of the tool is one fall; it writes its JSON when done (nothing partial).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from npgpe.training import Callback, Chunk, LearningCurve, Plan, RunConfig, train_steps
+from npgpe.training.config import STREAMS
+from npgpe.training.rundir import write_json
+
+STOPPED = 0.005  # m per agent step: stood still (crawler_falls' fall definition)
+LEAD = 3  # windows between T0 and the end of the fall window
+
+
+class Record(Callback):
+    """θ after the given numbers of steps (the θ that acts at that step)."""
+
+    def __init__(self, at: list[int]):
+        self.at, self.theta = set(at), {}
+
+    def on_step(self, chunk, t, s, u, r) -> None:
+        if t + 1 in self.at:
+            self.theta[t + 1] = chunk.learner.theta.copy()
+
+
+class Freeze(Callback):
+    """From step ``start`` on, θ is held at ``theta`` (row by row), and copy i's exploration noise is drawn
+    from ``noise[i]`` (None: its own stream goes on)."""
+
+    def __init__(self, start: int, theta: np.ndarray, noise: list):
+        self.start, self.frozen, self.noise = start, theta, noise
+
+    def on_step(self, chunk, t, s, u, r) -> None:
+        if t + 1 < self.start:
+            return
+        if t + 1 == self.start:
+            for i, generator in enumerate(self.noise):
+                if generator is not None:
+                    chunk.learner.rngs[i] = generator
+        chunk.learner.theta = self.frozen.copy()  # undo the step's update: the policy stays fixed
+
+
+def copies(plan: Plan, trial: int, n: int) -> Chunk:
+    """``n`` copies of ``trial`` of the plan's run, each with the trial's own generators (fresh objects on
+    the same seeds, so each copy draws the same numbers)."""
+    config = plan.config
+    streams = np.random.SeedSequence(config.seed).spawn(config.trials)[trial].spawn(len(STREAMS))
+    rngs = {name: [np.random.Generator(np.random.PCG64(streams[i])) for _ in range(n)]
+            for i, name in enumerate(STREAMS)}
+    plan = replace(plan, chunks=((trial,) * n,))
+    learner = plan.make_learner(rngs["learner"])
+    curve = LearningCurve.for_plan(plan, n, learner.exploration_scale().shape[-1])
+    return Chunk(plan, 0, [trial] * n, rngs, learner, plan.make_trials(rngs["env"]), curve)
+
+
+def measured_fall(directory: Path, trial: int) -> tuple[RunConfig, int, np.ndarray]:
+    """The run, the end step F of ``trial``'s fall window and its measured window rewards."""
+    stored = json.loads((directory / "config.json").read_text())
+    config = RunConfig(**stored["run"])
+    summary = json.loads((directory / "summary.json").read_text())
+    fall = next((f for f in summary["falls"] if f["trial"] == trial), None)
+    if fall is None:
+        fallen = [f["trial"] for f in summary["falls"]]
+        raise ValueError(f"trial {trial} did not fall in {directory} (its falls: {fallen or 'none'})")
+    for part in sorted(directory.glob("part-*.npz")):
+        with np.load(part) as arrays:
+            rows = list(arrays["trials"])
+            if trial in rows:
+                return config, int(fall["fall_window_end_step"]), arrays["window_reward"][rows.index(trial)]
+    raise ValueError(f"{directory} holds no part with trial {trial}")
+
+
+def frozen_falls(directory: Path, trial: int, n_copies: int, hold: int, noise_seed: int = 0) -> dict:
+    config, end, measured = measured_fall(directory, trial)
+    plan = Plan.resolve(replace(config, greedy_steps=0))
+    w = plan.config.window
+    start = end - LEAD * w
+    if start < w:
+        raise ValueError(f"the fall of trial {trial} ends at step {end}: too early for {LEAD} windows before it")
+    moments = [start, end - 2 * w, end - w, end]
+    first = copies(replace(plan, config=replace(plan.config, steps=end)), trial, 1)
+    record = Record(moments)
+    train_steps(first, 0, [record])
+    if not np.array_equal(first.curve.reward[0, : end // w], measured[: end // w]):
+        raise ValueError(f"trial {trial} rerun is not the measured trajectory (the code changed since {directory})")
+    n = len(moments) * n_copies
+    theta = np.concatenate([np.repeat(record.theta[m], n_copies, axis=0) for m in moments])
+    noise = [None if i % n_copies == 0 else
+             np.random.Generator(np.random.PCG64(np.random.SeedSequence(noise_seed, spawn_key=(trial, i))))
+             for i in range(n)]
+    steps = start + hold
+    held = copies(replace(plan, config=replace(plan.config, steps=steps)), trial, n)
+    started = time.perf_counter()
+    train_steps(held, 0, [Freeze(start, theta, noise)])
+    reward = held.curve.reward[:, : steps // w]
+    same_before = bool(np.array_equal(reward[:, : start // w], np.repeat(measured[None, : start // w], n, axis=0)))
+    after = reward[:, start // w:]
+    result = {"source": str(directory), "trial": trial, "fall_window_end": end, "window": w, "start": start,
+              "hold": hold, "copies_per_theta": n_copies, "noise_seed": noise_seed, "seconds": time.perf_counter() - started,
+              "copies_equal_the_measured_run_before_start": same_before,
+              "measured_windows_from_start": measured[start // w: start // w + LEAD + 1].tolist(), "thetas": []}
+    for j, moment in enumerate(moments):
+        rows = after[j * n_copies:(j + 1) * n_copies]
+        stops = [int(np.flatnonzero(row < STOPPED)[0]) if (row < STOPPED).any() else None for row in rows]
+        result["thetas"].append({
+            "theta_after_step": moment, "stopped": sum(s is not None for s in stops),
+            "stopped_in_window": stops, "mean_reward_held": float(np.mean(rows)),
+            "window_reward": rows.tolist(), "theta": record.theta[moment][0].tolist()})
+    return result
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("measurement", type=Path, help="a crawler_falls directory (config.json, summary.json, parts)")
+    parser.add_argument("--trial", type=int, required=True, help="a trial that fell there")
+    parser.add_argument("--copies", type=int, default=6, help="noise streams per θ (the first: the trial's own)")
+    parser.add_argument("--hold", type=int, default=10000, help="steps with θ held, from T0")
+    parser.add_argument("--noise-seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, required=True)
+    args = parser.parse_args(argv)
+    try:
+        if args.copies < 1 or args.hold < 1 or args.noise_seed < 0:
+            raise ValueError(f"--copies and --hold must be positive and --noise-seed ≥ 0, got {args.copies}, "
+                             f"{args.hold} and {args.noise_seed}")
+        if not args.out.parent.is_dir():
+            raise ValueError(f"--out {args.out}: no directory {args.out.parent}")
+        result = frozen_falls(args.measurement, args.trial, args.copies, args.hold, args.noise_seed)
+        write_json(args.out, result)
+    except (ValueError, OSError, KeyError, TypeError) as error:
+        print(f"frozen_falls: error: {error}", file=sys.stderr)
+        return 2
+    print(f"trial {args.trial}, fall window ending at {result['fall_window_end']}; θ held from step {result['start']} "
+          f"for {args.hold} steps, {args.copies} noise streams each (the copies repeat the measured run up to "
+          f"there: {result['copies_equal_the_measured_run_before_start']}):")
+    for entry in result["thetas"]:
+        print(f"  θ after step {entry['theta_after_step']}: {entry['stopped']} of {args.copies} stop, "
+              f"mean reward held {entry['mean_reward_held']:.4f} m/step, windows of stopping {entry['stopped_in_window']}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
