@@ -8,14 +8,16 @@ each copy's θ is set to the trial's θ after one of the steps T0, F − 2w, F �
 first run to F) and held there; its exploration noise becomes a stream of its own (copy 0 of each θ
 keeps the trial's). The copies then act with a fixed policy, from the robot's state at T0 (still
 crawling), for ``--hold`` steps. A copy *stops* when one of its windows after T0 falls below 0.005
-m/step. Read per θ:
+m/step. With ``--mix``, for each later step m also the two halves swapped: θ = [w(T0), D(m)] and
+[w(m), D(T0)] (w the controller's weights, D the exploration's factor), which tells a gait lost with
+the mean controller from one lost with the exploration that shrank. Read per θ:
 
 - θ(T0), the policy that crawled, stops in many noise streams: the fall is an event of the robot's state
   (the gait's basin is small under this noise), which no bound on the updates can prevent;
 - θ(T0) keeps crawling but θ(F) stops in every stream: the updates took the policy over the edge.
 
     python tools/frozen_falls.py docs/results/falls/npg-u-2027-k0.01 --trial 85 [--copies 6]
-        [--hold 10000] --out docs/results/falls/frozen-2027-85.json
+        [--hold 10000] [--mix] --out docs/results/falls/frozen-2027-85.json
 
 Each run of the tool is one fall; it writes its JSON when done (nothing partial).
 """
@@ -97,7 +99,21 @@ def measured_fall(directory: Path, trial: int) -> tuple[RunConfig, int, np.ndarr
     raise ValueError(f"{directory} holds no part with trial {trial}")
 
 
-def frozen_falls(directory: Path, trial: int, n_copies: int, hold: int, noise_seed: int = 0) -> dict:
+def held_thetas(recorded: dict[int, np.ndarray], moments: list[int], n: int, mix: bool) -> list[tuple[str, np.ndarray]]:
+    """(label, θ) to hold: θ after each moment, and with ``mix`` the halves of the first moment's θ and each
+    later one's swapped (the first ``n`` entries are the controller's weights w)."""
+    held = [(f"theta({m})", recorded[m]) for m in moments]
+    if mix:
+        first = recorded[moments[0]]
+        for m in moments[1:]:
+            later = recorded[m]
+            held.append((f"w({moments[0]}) D({m})", np.concatenate([first[:, :n], later[:, n:]], axis=1)))
+            held.append((f"w({m}) D({moments[0]})", np.concatenate([later[:, :n], first[:, n:]], axis=1)))
+    return held
+
+
+def frozen_falls(directory: Path, trial: int, n_copies: int, hold: int, noise_seed: int = 0,
+                 mix: bool = False) -> dict:
     config, end, measured = measured_fall(directory, trial)
     plan = Plan.resolve(replace(config, greedy_steps=0))
     w = plan.config.window
@@ -110,8 +126,9 @@ def frozen_falls(directory: Path, trial: int, n_copies: int, hold: int, noise_se
     train_steps(first, 0, [record])
     if not np.array_equal(first.curve.reward[0, : end // w], measured[: end // w]):
         raise ValueError(f"trial {trial} rerun is not the measured trajectory (the code changed since {directory})")
-    n = len(moments) * n_copies
-    theta = np.concatenate([np.repeat(record.theta[m], n_copies, axis=0) for m in moments])
+    held_list = held_thetas(record.theta, moments, plan.controller.n_params, mix)
+    n = len(held_list) * n_copies
+    theta = np.concatenate([np.repeat(value, n_copies, axis=0) for _, value in held_list])
     noise = [None if i % n_copies == 0 else
              np.random.Generator(np.random.PCG64(np.random.SeedSequence(noise_seed, spawn_key=(trial, i))))
              for i in range(n)]
@@ -126,13 +143,14 @@ def frozen_falls(directory: Path, trial: int, n_copies: int, hold: int, noise_se
               "hold": hold, "copies_per_theta": n_copies, "noise_seed": noise_seed, "seconds": time.perf_counter() - started,
               "copies_equal_the_measured_run_before_start": same_before,
               "measured_windows_from_start": measured[start // w: start // w + LEAD + 1].tolist(), "thetas": []}
-    for j, moment in enumerate(moments):
+    for j, (label, value) in enumerate(held_list):
         rows = after[j * n_copies:(j + 1) * n_copies]
         stops = [int(np.flatnonzero(row < STOPPED)[0]) if (row < STOPPED).any() else None for row in rows]
         result["thetas"].append({
-            "theta_after_step": moment, "stopped": sum(s is not None for s in stops),
+            "held": label, "stopped": sum(s is not None for s in stops),
             "stopped_in_window": stops, "mean_reward_held": float(np.mean(rows)),
-            "window_reward": rows.tolist(), "theta": record.theta[moment][0].tolist()})
+            "window_reward": rows.tolist(), "theta": value[0].tolist(),
+            "exploration_std": held.learner.exploration_scale(value)[0].tolist()})
     return result
 
 
@@ -143,6 +161,7 @@ def main(argv=None) -> int:
     parser.add_argument("--copies", type=int, default=6, help="noise streams per θ (the first: the trial's own)")
     parser.add_argument("--hold", type=int, default=10000, help="steps with θ held, from T0")
     parser.add_argument("--noise-seed", type=int, default=0)
+    parser.add_argument("--mix", action="store_true", help="also hold θ(T0) and each later θ with their w and D swapped")
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
     try:
@@ -151,7 +170,7 @@ def main(argv=None) -> int:
                              f"{args.hold} and {args.noise_seed}")
         if not args.out.parent.is_dir():
             raise ValueError(f"--out {args.out}: no directory {args.out.parent}")
-        result = frozen_falls(args.measurement, args.trial, args.copies, args.hold, args.noise_seed)
+        result = frozen_falls(args.measurement, args.trial, args.copies, args.hold, args.noise_seed, args.mix)
         write_json(args.out, result)
     except (ValueError, OSError, KeyError, TypeError) as error:
         print(f"frozen_falls: error: {error}", file=sys.stderr)
@@ -160,7 +179,8 @@ def main(argv=None) -> int:
           f"for {args.hold} steps, {args.copies} noise streams each (the copies repeat the measured run up to "
           f"there: {result['copies_equal_the_measured_run_before_start']}):")
     for entry in result["thetas"]:
-        print(f"  θ after step {entry['theta_after_step']}: {entry['stopped']} of {args.copies} stop, "
+        print(f"  {entry['held']:<22} (stds {', '.join(f'{x:.3g}' for x in entry['exploration_std'])}): "
+              f"{entry['stopped']} of {args.copies} stop, "
               f"mean reward held {entry['mean_reward_held']:.4f} m/step, windows of stopping {entry['stopped_in_window']}")
     return 0
 

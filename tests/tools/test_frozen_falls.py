@@ -35,7 +35,7 @@ def measurement(tmp_path_factory):
 def test_the_copies_repeat_the_trial_and_hold_its_theta_of_that_step(measurement):
     result = frozen_falls.frozen_falls(measurement, 1, n_copies=2, hold=300)
     assert result["copies_equal_the_measured_run_before_start"] is True
-    assert result["start"] == 500 and [e["theta_after_step"] for e in result["thetas"]] == [500, 600, 700, 800]
+    assert result["start"] == 500 and [e["held"] for e in result["thetas"]] == [f"theta({m})" for m in (500, 600, 700, 800)]
     assert all(np.shape(e["window_reward"]) == (2, 3) for e in result["thetas"])
     # θ after 500 steps, from the library's ordinary run of 500 steps (another path): its w part
     run = train(RunConfig(task="crawler", learner="npg-u", steps=500, trials=2, seed=3, window=100, workers=1,
@@ -78,3 +78,12 @@ def test_a_missing_measurement_is_one_line_and_exit_2(tmp_path):
                            "--trial", "1", "--out", str(tmp_path / "f.json")], cwd=ROOT, capture_output=True,
                           text=True, timeout=300)
     assert done.returncode == 2 and done.stderr.count("\n") == 1 and "nope" in done.stderr, done.stderr
+
+
+def test_mix_swaps_the_controller_and_the_exploration_halves():
+    n = 6  # the crawler's w
+    recorded = {5: np.arange(9.0)[None], 7: -np.arange(9.0)[None]}
+    held = dict(frozen_falls.held_thetas(recorded, [5, 7], n, mix=True))
+    assert list(held) == ["theta(5)", "theta(7)", "w(5) D(7)", "w(7) D(5)"]
+    assert held["w(5) D(7)"].tolist() == [[0, 1, 2, 3, 4, 5, -6, -7, -8]]
+    assert held["w(7) D(5)"].tolist() == [[0, -1, -2, -3, -4, -5, 6, 7, 8]]
