@@ -10,14 +10,16 @@ keeps the trial's). The copies then act with a fixed policy, from the robot's st
 crawling), for ``--hold`` steps. A copy *stops* when one of its windows after T0 falls below 0.005
 m/step. With ``--mix``, for each later step m also the two halves swapped: θ = [w(T0), D(m)] and
 [w(m), D(T0)] (w the controller's weights, D the exploration's factor), which tells a gait lost with
-the mean controller from one lost with the exploration that shrank. Read per θ:
+the mean controller from one lost with the exploration that shrank. With ``--quiet S``, also each moment's w with the exploration all but off
+(D = S·I, e.g. 1e-4; control-based learners): is a capture driven by the exploration noise, or does the
+mean controller itself lose the gait? Read per θ:
 
 - θ(T0), the policy that crawled, stops in many noise streams: the fall is an event of the robot's state
   (the gait's basin is small under this noise), which no bound on the updates can prevent;
 - θ(T0) keeps crawling but θ(F) stops in every stream: the updates took the policy over the edge.
 
     python tools/frozen_falls.py docs/results/falls/npg-u-2027-k0.01 --trial 85 [--copies 6]
-        [--hold 10000] [--mix] --out docs/results/falls/frozen-2027-85.json
+        [--hold 10000] [--mix] [--quiet 1e-4] --out docs/results/falls/frozen-2027-85.json
 
 Each run of the tool is one fall; it writes its JSON when done (nothing partial).
 """
@@ -99,9 +101,11 @@ def measured_fall(directory: Path, trial: int) -> tuple[RunConfig, int, np.ndarr
     raise ValueError(f"{directory} holds no part with trial {trial}")
 
 
-def held_thetas(recorded: dict[int, np.ndarray], moments: list[int], n: int, mix: bool) -> list[tuple[str, np.ndarray]]:
+def held_thetas(recorded: dict[int, np.ndarray], moments: list[int], n: int, mix: bool,
+                quiet: float | None = None, diagonal: np.ndarray | None = None) -> list[tuple[str, np.ndarray]]:
     """(label, θ) to hold: θ after each moment, and with ``mix`` the halves of the first moment's θ and each
-    later one's swapped (the first ``n`` entries are the controller's weights w)."""
+    later one's swapped (the first ``n`` entries are the controller's weights w); with ``quiet``, each
+    moment's w with D = quiet·I (``diagonal``: the positions of D's diagonal in θ)."""
     held = [(f"theta({m})", recorded[m]) for m in moments]
     if mix:
         first = recorded[moments[0]]
@@ -109,11 +113,17 @@ def held_thetas(recorded: dict[int, np.ndarray], moments: list[int], n: int, mix
             later = recorded[m]
             held.append((f"w({moments[0]}) D({m})", np.concatenate([first[:, :n], later[:, n:]], axis=1)))
             held.append((f"w({m}) D({moments[0]})", np.concatenate([later[:, :n], first[:, n:]], axis=1)))
+    if quiet is not None:
+        for m in moments:
+            value = recorded[m].copy()
+            value[:, n:] = 0.0
+            value[:, diagonal] = quiet
+            held.append((f"w({m}) D={quiet:g}", value))
     return held
 
 
 def frozen_falls(directory: Path, trial: int, n_copies: int, hold: int, noise_seed: int = 0,
-                 mix: bool = False) -> dict:
+                 mix: bool = False, quiet: float | None = None) -> dict:
     config, end, measured = measured_fall(directory, trial)
     plan = Plan.resolve(replace(config, greedy_steps=0))
     w = plan.config.window
@@ -126,7 +136,12 @@ def frozen_falls(directory: Path, trial: int, n_copies: int, hold: int, noise_se
     train_steps(first, 0, [record])
     if not np.array_equal(first.curve.reward[0, : end // w], measured[: end // w]):
         raise ValueError(f"trial {trial} rerun is not the measured trajectory (the code changed since {directory})")
-    held_list = held_thetas(record.theta, moments, plan.controller.n_params, mix)
+    diagonal = None
+    if quiet is not None:
+        if not hasattr(first.learner, "_diagonal_of_factor"):
+            raise ValueError(f"--quiet holds D = S·I of a control-based learner, not of {config.learner}")
+        diagonal = first.learner._diagonal_of_factor()
+    held_list = held_thetas(record.theta, moments, plan.controller.n_params, mix, quiet, diagonal)
     n = len(held_list) * n_copies
     theta = np.concatenate([np.repeat(value, n_copies, axis=0) for _, value in held_list])
     noise = [None if i % n_copies == 0 else
@@ -162,15 +177,20 @@ def main(argv=None) -> int:
     parser.add_argument("--hold", type=int, default=10000, help="steps with θ held, from T0")
     parser.add_argument("--noise-seed", type=int, default=0)
     parser.add_argument("--mix", action="store_true", help="also hold θ(T0) and each later θ with their w and D swapped")
+    parser.add_argument("--quiet", type=float, default=None, metavar="S",
+                        help="also hold each moment's w with D = S·I (exploration all but off; control-based learners)")
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
     try:
+        if args.quiet is not None and not (np.isfinite(args.quiet) and args.quiet > 0):
+            raise ValueError(f"--quiet must be a positive number, got {args.quiet}")
         if args.copies < 1 or args.hold < 1 or args.noise_seed < 0:
             raise ValueError(f"--copies and --hold must be positive and --noise-seed ≥ 0, got {args.copies}, "
                              f"{args.hold} and {args.noise_seed}")
         if not args.out.parent.is_dir():
             raise ValueError(f"--out {args.out}: no directory {args.out.parent}")
-        result = frozen_falls(args.measurement, args.trial, args.copies, args.hold, args.noise_seed, args.mix)
+        result = frozen_falls(args.measurement, args.trial, args.copies, args.hold, args.noise_seed, args.mix,
+                              args.quiet)
         write_json(args.out, result)
     except (ValueError, OSError, KeyError, TypeError) as error:
         print(f"frozen_falls: error: {error}", file=sys.stderr)

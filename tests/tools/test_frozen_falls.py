@@ -64,6 +64,7 @@ def test_a_held_theta_stays_held_and_each_copy_draws_its_own_noise():
 @pytest.mark.parametrize("args, says", [
     (["--trial", "0"], "trial 0 did not fall"),
     (["--trial", "1", "--copies", "0"], "--copies"),
+    (["--trial", "1", "--quiet", "-1"], "--quiet"),
 ])
 def test_bad_input_is_one_line_and_exit_2(measurement, tmp_path, args, says):
     out = tmp_path / "frozen.json"
@@ -87,3 +88,16 @@ def test_mix_swaps_the_controller_and_the_exploration_halves():
     assert list(held) == ["theta(5)", "theta(7)", "w(5) D(7)", "w(7) D(5)"]
     assert held["w(5) D(7)"].tolist() == [[0, 1, 2, 3, 4, 5, -6, -7, -8]]
     assert held["w(7) D(5)"].tolist() == [[0, -1, -2, -3, -4, -5, 6, 7, 8]]
+
+
+def test_quiet_holds_w_with_the_exploration_all_but_off():
+    recorded = {5: np.arange(9.0)[None] + 1.0}
+    held = dict(frozen_falls.held_thetas(recorded, [5], 6, mix=False, quiet=1e-4, diagonal=np.array([6, 8])))
+    assert held["w(5) D=0.0001"].tolist() == [[1, 2, 3, 4, 5, 6, 1e-4, 0, 1e-4]]
+
+
+def test_a_quiet_copy_runs_and_reads_its_std(measurement):
+    result = frozen_falls.frozen_falls(measurement, 1, n_copies=1, hold=200, quiet=1e-4)
+    quiet = [e for e in result["thetas"] if "D=" in e["held"]]
+    assert len(quiet) == 4 and all(np.allclose(e["exploration_std"], 1e-4) for e in quiet)
+    assert all(np.all(np.isfinite(e["window_reward"])) for e in quiet)
