@@ -6,7 +6,8 @@ itself: the same generators, so up to step T0 = F − 3w, one window before the 
 is the trial's own trajectory, bit for bit (checked against the measurement's window rewards). At T0
 each copy's θ is set to the trial's θ after one of the steps T0, F − 2w, F − w and F (recorded on a
 first run to F) and held there; its exploration noise becomes a stream of its own (copy 0 of each θ
-keeps the trial's). The copies then act with a fixed policy, from the robot's state at T0 (still
+keeps the trial's; the others draw from streams of their own, so two θ's copies never share noise). The
+copies then act with a fixed policy, from the robot's state at T0 (still
 crawling), for ``--hold`` steps. A copy *stops* when one of its windows after T0 falls below 0.005
 m/step. With ``--mix``, for each later step m also the two halves swapped: θ = [w(T0), D(m)] and
 [w(m), D(T0)] (w the controller's weights, D the exploration's factor), which tells a gait lost with
@@ -35,8 +36,11 @@ from pathlib import Path
 
 import numpy as np
 
-from npgpe.training import Callback, Chunk, LearningCurve, Plan, RunConfig, train_steps
+from npgpe.algorithms import DivergedError
+from npgpe.algorithms.control_based import ControlExploration
+from npgpe.training import Callback, Chunk, InvalidPhysicsError, LearningCurve, Plan, RunConfig, train_steps
 from npgpe.training.config import STREAMS
+from npgpe.training.normaliser import StateNormaliser
 from npgpe.training.rundir import write_json
 
 STOPPED = 0.005  # m per agent step: stood still (crawler_falls' fall definition)
@@ -44,7 +48,7 @@ LEAD = 3  # windows between T0 and the end of the fall window
 
 
 class Record(Callback):
-    """θ after the given numbers of steps (the θ that acts at that step)."""
+    """The learner's θ after the given numbers of steps (NAC(u) applies an update inside the next act)."""
 
     def __init__(self, at: list[int]):
         self.at, self.theta = set(at), {}
@@ -56,7 +60,9 @@ class Record(Callback):
 
 class Freeze(Callback):
     """From step ``start`` on, θ is held at ``theta`` (row by row), and copy i's exploration noise is drawn
-    from ``noise[i]`` (None: its own stream goes on)."""
+    from ``noise[i]`` (None: its own stream goes on). θ is put back after each learn(); NAC(u) updates θ
+    inside act(), before its draw, so its step size α is set to 0 as well (θ + 0·g̃ = θ), and the floor
+    on the exploration (``min_std``, applied there too) lowered to the held θ's smallest std."""
 
     def __init__(self, start: int, theta: np.ndarray, noise: list):
         self.start, self.frozen, self.noise = start, theta, noise
@@ -64,11 +70,15 @@ class Freeze(Callback):
     def on_step(self, chunk, t, s, u, r) -> None:
         if t + 1 < self.start:
             return
+        learner = chunk.learner
         if t + 1 == self.start:
             for i, generator in enumerate(self.noise):
                 if generator is not None:
-                    chunk.learner.rngs[i] = generator
-        chunk.learner.theta = self.frozen.copy()  # undo the step's update: the policy stays fixed
+                    learner.rngs[i] = generator
+            learner.hparams["alpha"] = 0.0
+            smallest = float(np.min(self.frozen[:, learner._diagonal_of_factor()]))
+            learner.hparams["min_std"] = min(learner.hparams["min_std"], smallest)
+        learner.theta = self.frozen.copy()  # undo the step's update: the policy stays fixed
 
 
 def copies(plan: Plan, trial: int, n: int) -> Chunk:
@@ -81,7 +91,8 @@ def copies(plan: Plan, trial: int, n: int) -> Chunk:
     plan = replace(plan, chunks=((trial,) * n,))
     learner = plan.make_learner(rngs["learner"])
     curve = LearningCurve.for_plan(plan, n, learner.exploration_scale().shape[-1])
-    return Chunk(plan, 0, [trial] * n, rngs, learner, plan.make_trials(rngs["env"]), curve)
+    normaliser = StateNormaliser(n, plan.controller.n_state) if plan.normalise else None
+    return Chunk(plan, 0, [trial] * n, rngs, learner, plan.make_trials(rngs["env"]), curve, normaliser)
 
 
 def measured_fall(directory: Path, trial: int) -> tuple[RunConfig, int, np.ndarray]:
@@ -127,6 +138,8 @@ def frozen_falls(directory: Path, trial: int, n_copies: int, hold: int, noise_se
     config, end, measured = measured_fall(directory, trial)
     plan = Plan.resolve(replace(config, greedy_steps=0))
     w = plan.config.window
+    if hold % w:
+        raise ValueError(f"--hold {hold} must be a multiple of the measurement's window of {w} steps")
     start = end - LEAD * w
     if start < w:
         raise ValueError(f"the fall of trial {trial} ends at step {end}: too early for {LEAD} windows before it")
@@ -138,7 +151,7 @@ def frozen_falls(directory: Path, trial: int, n_copies: int, hold: int, noise_se
         raise ValueError(f"trial {trial} rerun is not the measured trajectory (the code changed since {directory})")
     diagonal = None
     if quiet is not None:
-        if not hasattr(first.learner, "_diagonal_of_factor"):
+        if not isinstance(first.learner, ControlExploration):
             raise ValueError(f"--quiet holds D = S·I of a control-based learner, not of {config.learner}")
         diagonal = first.learner._diagonal_of_factor()
     held_list = held_thetas(record.theta, moments, plan.controller.n_params, mix, quiet, diagonal)
@@ -192,7 +205,7 @@ def main(argv=None) -> int:
         result = frozen_falls(args.measurement, args.trial, args.copies, args.hold, args.noise_seed, args.mix,
                               args.quiet)
         write_json(args.out, result)
-    except (ValueError, OSError, KeyError, TypeError) as error:
+    except (ValueError, OSError, KeyError, TypeError, DivergedError, InvalidPhysicsError) as error:
         print(f"frozen_falls: error: {error}", file=sys.stderr)
         return 2
     print(f"trial {args.trial}, fall window ending at {result['fall_window_end']}; θ held from step {result['start']} "

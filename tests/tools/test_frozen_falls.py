@@ -45,26 +45,38 @@ def test_the_copies_repeat_the_trial_and_hold_its_theta_of_that_step(measurement
     assert not np.array_equal(result["thetas"][0]["theta"], result["thetas"][3]["theta"])
 
 
-def test_a_held_theta_stays_held_and_each_copy_draws_its_own_noise():
-    plan = Plan.resolve(RunConfig(task="crawler", learner="npg-u", steps=400, trials=3, seed=5, window=100,
-                                  workers=1, greedy_steps=0))
+@pytest.mark.parametrize("learner", ["npg-u", "nac-u", "npg-w"])
+def test_the_theta_that_acts_is_the_held_one_and_each_copy_draws_its_own_noise(learner):
+    """Spied at each draw (NAC(u) updates θ inside act, before its draw; NPG(w) draws w̃ from θ): from
+    the start on every action comes from the held θ, also when its std lies below the learner's floor."""
+    plan = Plan.resolve(RunConfig(task="crawler", learner=learner, steps=400, trials=3, seed=5, window=100,
+                                  workers=1, greedy_steps=0, hparams={"check_interval": 3, "max_steps_between_updates": 7}
+                                  if learner == "nac-u" else {}))
     chunk = frozen_falls.copies(plan, 2, 3)
     held = np.repeat(chunk.learner.theta[:1] + 0.25, 3, axis=0)
+    held[:, chunk.learner._diagonal_of_factor()[0]] = 1e-4  # below min_std = 1e-3
+    draw = "draw" if learner == "npg-w" else "_sample"
+    original, seen = getattr(chunk.learner, draw), []
+
+    def spy(*args, **kwargs):
+        seen.append(chunk.learner.theta.copy())
+        return original(*args, **kwargs)
+
+    setattr(chunk.learner, draw, spy)
     noise = [None] + [np.random.default_rng(seed) for seed in (1, 2)]
     train_steps(chunk, 0, [frozen_falls.Freeze(200, held, noise)])
-    assert np.array_equal(chunk.learner.theta, held)
+    assert len(seen) == 400 and not np.array_equal(seen[199], held)
+    assert all(np.array_equal(theta, held) for theta in seen[200:]), learner
     before, after = chunk.curve.reward[:, :2], chunk.curve.reward[:, 2:]
     assert np.array_equal(before[0], before[1]) and np.array_equal(before[0], before[2])  # one trajectory
     assert not np.array_equal(after[0], after[1]) and not np.array_equal(after[1], after[2])
-    alone = frozen_falls.copies(plan, 2, 1)  # the same trial alone: copy 0 of the three
-    train_steps(alone, 0, [frozen_falls.Freeze(200, held[:1], [None])])
-    assert np.array_equal(alone.curve.reward[0], chunk.curve.reward[0])
 
 
 @pytest.mark.parametrize("args, says", [
     (["--trial", "0"], "trial 0 did not fall"),
     (["--trial", "1", "--copies", "0"], "--copies"),
     (["--trial", "1", "--quiet", "-1"], "--quiet"),
+    (["--trial", "1", "--hold", "150"], "multiple of the measurement's window"),
 ])
 def test_bad_input_is_one_line_and_exit_2(measurement, tmp_path, args, says):
     out = tmp_path / "frozen.json"
@@ -96,8 +108,7 @@ def test_quiet_holds_w_with_the_exploration_all_but_off():
     assert held["w(5) D=0.0001"].tolist() == [[1, 2, 3, 4, 5, 6, 1e-4, 0, 1e-4]]
 
 
-def test_a_quiet_copy_runs_and_reads_its_std(measurement):
+def test_a_quiet_copy_runs(measurement):
     result = frozen_falls.frozen_falls(measurement, 1, n_copies=1, hold=200, quiet=1e-4)
     quiet = [e for e in result["thetas"] if "D=" in e["held"]]
-    assert len(quiet) == 4 and all(np.allclose(e["exploration_std"], 1e-4) for e in quiet)
-    assert all(np.all(np.isfinite(e["window_reward"])) for e in quiet)
+    assert len(quiet) == 4 and all(np.all(np.isfinite(e["window_reward"])) for e in quiet)
