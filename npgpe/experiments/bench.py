@@ -236,7 +236,8 @@ def choose(rows: list[dict[str, Any]], budget: int, trials: int, out: str | os.P
             entry = {"hparams": point(best), f"tuning_{score}_lower_quartile": value,
                      "tuning_final_average_reward": float(best["final_average_reward"]),
                      "axes": {**{k: (v if v != "edge" else ("edge" if rounds_left else "edge: rounds"))
-                                 for k, v in status.items()}, **{k: "held" for k in held}},
+                                 for k, v in status.items()},
+                              **{k: "held" if k in (centre or {}) else "held: default" for k in held}},
                      "source": f"npgpe bench --tune: the best lower quartile of the {score} score over "
                                f"{trials} trials, of {len(members)} grid points x {budget} steps on seed {TUNING_SEED}"}
         else:

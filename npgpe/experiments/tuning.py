@@ -94,12 +94,17 @@ class Axis:
         """The lattice k of ``value`` (None: not a lattice value)."""
         return next((k for k in range(-60, 61) if _same(self.at(k), value)), None)
 
+    def contains(self, value) -> bool:
+        """Whether ``value`` lies within the stated bounds (a lattice value rounded to its digits counts as
+        on a bound it lies within 1e-9 of)."""
+        return self.low * (1 - 1e-9) <= value <= self.high * (1 + 1e-9)
+
     def neighbours(self, value) -> tuple:
         """(the lattice value below, the one above), each None when beyond the bound."""
         k = self.index(value)
         below, above = ((self.rounded(value / self.factor), self.rounded(value * self.factor)) if k is None
                         else (self.at(k - 1), self.at(k + 1)))
-        return tuple(v if self.low <= v <= self.high else None for v in (below, above))
+        return tuple(v if self.contains(v) else None for v in (below, above))
 
 
 def axes(method: str, task: str) -> list[Axis]:
@@ -144,7 +149,7 @@ def plan(method: str, task: str, around: dict[str, Any] | None = None) -> tuple[
         return both, {}
     for axis in both:
         value = around.get(axis.key, axis.centre)
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not axis.low <= value <= axis.high:
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not axis.contains(value):
             raise ValueError(f"{method} on {task}: {axis.key} = {value!r} is not a number within the tuning's "
                              f"bounds [{axis.low:.4g}, {axis.high:.4g}]")
     key = step_key(method)
@@ -162,7 +167,7 @@ def grid(method: str, task: str, around: dict[str, Any] | None = None) -> list[d
     tuned, held = plan(method, task, around)
     points = [dict(held)]
     for axis in tuned:
-        points = [{**p, axis.key: v} for p in points for v in axis.values if axis.low <= v <= axis.high]
+        points = [{**p, axis.key: v} for p in points for v in axis.values if axis.contains(v)]
     return points
 
 

@@ -154,3 +154,22 @@ def test_choose_around_a_table_marks_the_held_axis_and_keeps_its_value():
     assert entry["hparams"] == grid[1] and entry["axes"] == {"alpha": "interior", "init_std": "held"}
     assert table["tuning"]["around"] == "t.json" and "reduced grid" in table["description"]
     assert "around" not in bench.choose(rows, budget=500, trials=1)["tuning"]
+
+
+def test_a_lattice_value_rounded_onto_a_bound_lies_within_it():
+    """Two decades below the default, the lattice value rounded to 4 digits may fall a hair below the
+    float bound (vpg-u on the LQR: 3e-07 against 3.0000000000000004e-07); it is within it."""
+    step = next(a for a in tuning.axes("vpg-u", "lqr") if a.key == "alpha")
+    bound = step.at(-4)
+    assert bound == pytest.approx(step.low, rel=1e-9) and step.contains(bound)
+    assert not step.contains(step.low * 0.99) and step.neighbours(bound)[0] is None
+    held = bench.tuning_grid("vpg-u", "lqr", {"alpha": bound, "init_std": default_hparams("vpg-u", "lqr")["init_std"]})
+    assert [p["alpha"] for p in held] == [bound, step.at(-3)]  # the one below is beyond the bound
+
+
+def test_a_method_the_table_leaves_out_is_held_at_its_default_and_says_so():
+    grid = bench.tuning_grid("npg-w", "lqr", {})
+    rows = [{"task": "lqr", "learner": "npg-w", "status": "done", "diverged": False, "final_average_reward": m,
+             "hparams": json.dumps(p)} for p, m in zip(grid, [1.0, 3.0, 2.0])]
+    entry = bench.choose(rows, budget=500, trials=1, around={"lqr": {}}, around_source="t.json")["tasks"]["lqr"]["npg-w"]
+    assert entry["axes"]["init_std"] == "held: default"
