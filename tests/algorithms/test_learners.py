@@ -443,3 +443,54 @@ def test_crawler_defaults_do_not_inflate_exploration_under_action_independent_re
         o = np.clip(u, 0.0, 1.0)
     growth = learner.exploration_scale().max(axis=1) / start
     assert growth.mean() <= NOISE_GROWTH_LIMIT, (growth.mean(), growth.max())
+
+
+def test_nac_u_against_a_per_trial_reference_that_solves_its_critic_every_step():
+    """NAC(u)'s critic and actor (Peters & Schaal 2008, LSTD-Q(λ)) recomputed per trial in plain numpy from
+    the learner's own features φ̂_t and rewards: z ← λz + φ̂_t, A ← A + z(φ̂_t − γφ̃_t)ᵀ, b ← b + z r_t,
+    [v, g̃] = (A + εI)⁻¹b solved at every step; every check_interval steps g̃ is compared with the previous
+    estimate; on an angle below the tolerance (or after max_steps_between_updates) θ ← θ + αg̃, the
+    exploration floored, and A, b, z forgotten. The learner solves only where it compares or updates."""
+    hp = {"check_interval": 3, "max_steps_between_updates": 7, "angle_tolerance_deg": 30.0, "lstd_lambda": 0.5}
+    learner = make_learner("nac-u", controller_for("lqr"), generators([31, 32, 33]),
+                           task_defaults=tasks.get("lqr").learner_defaults, **hp)
+    h, K, d = learner.hparams, *learner.theta.shape
+    m = learner.n_state_features
+    p = m + d
+    z, A, b = np.zeros((K, p)), np.zeros((K, p, p)), np.zeros((K, p))
+    theta, reference = learner.theta.copy(), np.zeros((K, d))
+    has_reference, since = np.zeros(K, dtype=bool), np.zeros(K, dtype=int)
+    diagonal = learner._diagonal_of_factor()
+    policy, env = Policy(learner, learner.controller), generators([41, 42, 43])
+    s, updates, pending = np.zeros(K), 0, None
+    for t in range(300):
+        u = policy.act(s[:, None])
+        if pending is not None:  # the transition t − 1 → t, processed in this act()
+            features, r = pending
+            next_features = np.concatenate([learner._state_features(s[:, None]), np.zeros((K, d))], axis=1)
+            for k in range(K):
+                z[k] = h["lstd_lambda"] * z[k] + features[k]
+                A[k] = A[k] + np.outer(z[k], features[k] - h["discount"] * next_features[k])
+                b[k] = b[k] + z[k] * r[k]
+                g = np.linalg.solve(A[k] + h["critic_ridge"] * np.eye(p), b[k])[m:]
+                since[k] += 1
+                check = since[k] % h["check_interval"] == 0
+                norm = np.linalg.norm(g) * np.linalg.norm(reference[k])
+                agree = bool(check and has_reference[k] and norm > 0 and
+                             g @ reference[k] / norm >= np.cos(np.radians(h["angle_tolerance_deg"])))
+                update = agree or since[k] >= h["max_steps_between_updates"]
+                if check:
+                    reference[k] = g
+                has_reference[k] = (has_reference[k] or check) and not update
+                if update:
+                    theta[k] = theta[k] + h["alpha"] * g
+                    theta[k, diagonal] = np.maximum(theta[k, diagonal], h["min_std"])
+                    z[k], A[k], b[k], since[k] = h["forgetting"] * z[k], h["forgetting"] * A[k], h["forgetting"] * b[k], 0
+                    updates += 1
+            np.testing.assert_allclose(learner.theta, theta, rtol=1e-9, atol=1e-12, err_msg=f"step {t}")
+        noise = np.array([lqr.NOISE_STD * g.standard_normal() for g in env])
+        features = learner.pending_features.copy()
+        s, r = lqr.step(s, u[:, 0], noise)
+        policy.learn(r)
+        pending = (features, r)
+    assert updates > 3 * K  # the rule fired, by agreement and by the step limit, in every trial
