@@ -38,9 +38,8 @@ import numpy as np
 
 from npgpe.algorithms import DivergedError
 from npgpe.algorithms.control_based import ControlExploration
-from npgpe.training import Callback, Chunk, InvalidPhysicsError, LearningCurve, Plan, RunConfig, train_steps
+from npgpe.training import Callback, Chunk, InvalidPhysicsError, Plan, RunConfig, train_steps
 from npgpe.training.config import STREAMS
-from npgpe.training.normaliser import StateNormaliser
 from npgpe.training.rundir import write_json
 
 STOPPED = 0.005  # m per agent step: stood still (crawler_falls' fall definition)
@@ -82,17 +81,11 @@ class Freeze(Callback):
 
 
 def copies(plan: Plan, trial: int, n: int) -> Chunk:
-    """``n`` copies of ``trial`` of the plan's run, each with the trial's own generators (fresh objects on
-    the same seeds, so each copy draws the same numbers)."""
-    config = plan.config
-    streams = np.random.SeedSequence(config.seed).spawn(config.trials)[trial].spawn(len(STREAMS))
-    rngs = {name: [np.random.Generator(np.random.PCG64(streams[i])) for _ in range(n)]
-            for i, name in enumerate(STREAMS)}
-    plan = replace(plan, chunks=((trial,) * n,))
-    learner = plan.make_learner(rngs["learner"])
-    curve = LearningCurve.for_plan(plan, n, learner.exploration_scale().shape[-1])
-    normaliser = StateNormaliser(n, plan.controller.n_state) if plan.normalise else None
-    return Chunk(plan, 0, [trial] * n, rngs, learner, plan.make_trials(rngs["env"]), curve, normaliser)
+    """``n`` copies of ``trial`` of the plan's run, each with the trial's own generators (each call of
+    ``plan.generators`` makes fresh ones on the same seeds, so each copy draws the same numbers)."""
+    own = [plan.generators([trial]) for _ in range(n)]
+    rngs = {name: [g for copy in own for g in copy[name]] for name in STREAMS}
+    return Chunk.build(replace(plan, chunks=((trial,) * n,)), rngs=rngs)
 
 
 def measured_fall(directory: Path, trial: int) -> tuple[RunConfig, int, np.ndarray]:

@@ -199,6 +199,47 @@ def _row_scores(row: dict[str, Any], score: str, out: Path | None) -> list[float
     return [float(row.get(f"{score}_average_reward", math.nan))]
 
 
+def _centre(centres: dict[str, dict[str, dict[str, Any]]] | None, task: str, method: str) -> dict[str, Any] | None:
+    """A method's values in an ``around`` table: None without a table (the 3 × 3 grid), {} for a method
+    the table leaves out (the reduced grid around its defaults)."""
+    return None if centres is None else centres.get(task, {}).get(method, {})
+
+
+def _entry(task: str, method: str, members: list[dict[str, Any]], budget: int, trials: int, out: Path | None,
+           rounds_left: bool, centre: dict[str, Any] | None) -> dict[str, Any]:
+    """One method's entry of :func:`choose`'s table on one task, from its tuning rows."""
+    tuned, held = tuning.plan(method, task, centre)
+    swept = [axis.key for axis in tuned] + list(held)
+    score = tuning_score(task)
+
+    def point(row):  # the row's grid point: its swept values, out of all its hyper-parameters
+        return {k: v for k, v in json.loads(row["hparams"]).items() if k in swept}
+
+    scores = [_row_scores(r, score, out) for r in members]
+    # a trial without a score counts as the worst (tuning.select); a point with none is not a choice
+    candidates = [{"scores": trials_, "eligible": r["status"] == "done" and not r["diverged"]
+                   and bool(np.isfinite(trials_).any())} for r, trials_ in zip(members, scores)]
+    chosen = tuning.select(candidates)
+    entry: dict[str, Any]
+    if chosen is not None:
+        best = members[chosen]
+        value = tuning.lower_quartiles(candidates)[chosen]
+        _, status = tuning.extension(method, task, point(best), [point(r) for r in members], centre)
+        entry = {"hparams": point(best), f"tuning_{score}_lower_quartile": value,
+                 "tuning_final_average_reward": float(best["final_average_reward"]),
+                 "axes": {**{k: (v if v != "edge" else ("edge" if rounds_left else "edge: rounds"))
+                             for k, v in status.items()},
+                          **{k: "held" if k in (centre or {}) else "held: default" for k in held}},
+                 "source": f"npgpe bench --tune: the best lower quartile of the {score} score over "
+                           f"{trials} trials, of {len(members)} grid points x {budget} steps on seed {TUNING_SEED}"}
+    else:
+        entry = {"hparams": {}, "source": f"registered defaults: all {len(members)} tuning points diverged "
+                                          f"or failed (seed {TUNING_SEED})"}
+    entry["grid"] = {tuning.point_key(point(r)): (float(r[f"{score}_average_reward"]) if r["status"] == "done"
+                                                  else None) for r in members}
+    return entry
+
+
 def choose(rows: list[dict[str, Any]], budget: int, trials: int, out: str | os.PathLike | None = None,
            rounds_left: bool = False, around: dict[str, dict[str, dict[str, Any]]] | None = None,
            around_source: str | None = None) -> dict[str, Any]:
@@ -215,37 +256,8 @@ def choose(rows: list[dict[str, Any]], budget: int, trials: int, out: str | os.P
     for row in rows:
         groups.setdefault((row["task"], row["learner"]), []).append(row)
     for (task, method), members in groups.items():
-        centre = None if around is None else around.get(task, {}).get(method, {})
-        tuned, held = tuning.plan(method, task, centre)
-        swept = [axis.key for axis in tuned] + list(held)
-        score = tuning_score(task)
-
-        def point(row):  # the row's grid point: its swept values, out of all its hyper-parameters
-            return {k: v for k, v in json.loads(row["hparams"]).items() if k in swept}
-
-        scores = [_row_scores(r, score, out) for r in members]
-        # a trial without a score counts as the worst (tuning.select); a point with none is not a choice
-        candidates = [{"scores": trials_, "eligible": r["status"] == "done" and not r["diverged"]
-                       and bool(np.isfinite(trials_).any())} for r, trials_ in zip(members, scores)]
-        chosen = tuning.select(candidates)
-        entry: dict[str, Any]
-        if chosen is not None:
-            best = members[chosen]
-            value = tuning.lower_quartiles(candidates)[chosen]
-            _, status = tuning.extension(method, task, point(best), [point(r) for r in members], centre)
-            entry = {"hparams": point(best), f"tuning_{score}_lower_quartile": value,
-                     "tuning_final_average_reward": float(best["final_average_reward"]),
-                     "axes": {**{k: (v if v != "edge" else ("edge" if rounds_left else "edge: rounds"))
-                                 for k, v in status.items()},
-                              **{k: "held" if k in (centre or {}) else "held: default" for k in held}},
-                     "source": f"npgpe bench --tune: the best lower quartile of the {score} score over "
-                               f"{trials} trials, of {len(members)} grid points x {budget} steps on seed {TUNING_SEED}"}
-        else:
-            entry = {"hparams": {}, "source": f"registered defaults: all {len(members)} tuning points diverged "
-                                              f"or failed (seed {TUNING_SEED})"}
-        entry["grid"] = {tuning.point_key(point(r)): (float(r[f"{score}_average_reward"]) if r["status"] == "done"
-                                                      else None) for r in members}
-        table.setdefault(task, {})[method] = entry
+        table.setdefault(task, {})[method] = _entry(task, method, members, budget, trials, out, rounds_left,
+                                                    _centre(around, task, method))
     shape = ("a 3 x 3 grid" if around is None else
              f"the reduced grid (the step axis alone, 3 points around the choice in {around_source}, the other "
              "axis held at it)")
@@ -278,11 +290,7 @@ def tune(task_names: str, methods: str, budget: str, trials: int, out: str | os.
     if len(budgets) != 1:
         raise ValueError(f"--tune takes one --budget (the budget the choice is for), got {budget!r}")
     centres = load_hparams(around) if around is not None else None
-
-    def centre(task, method):  # a method the table leaves out: the reduced grid around its defaults
-        return None if centres is None else centres.get(task, {}).get(method, {})
-
-    points = {(task, method): tuning_grid(method, task, centre(task, method))
+    points = {(task, method): tuning_grid(method, task, _centre(centres, task, method))
               for task in chosen_tasks for method in chosen}
     configs = tune_cells(chosen_tasks, chosen, budgets[0], trials, points)
     sweep.validate_cells(configs)
@@ -301,7 +309,7 @@ def tune(task_names: str, methods: str, budget: str, trials: int, out: str | os.
             for (task, method), tried in points.items():
                 best = table["tasks"][task][method]["hparams"]
                 if best and round_ < tuning.ROUNDS:
-                    new, _ = tuning.extension(method, task, best, tried, centre(task, method))
+                    new, _ = tuning.extension(method, task, best, tried, _centre(centres, task, method))
                     tried.extend(new)
                     added += len(new)
             if not added:

@@ -177,9 +177,11 @@ class Chunk:
     last_step: int | None = None  # the step train_steps stopped at (None: it never started)
 
     @classmethod
-    def build(cls, plan: Plan, index: int = 0) -> "Chunk":
+    def build(cls, plan: Plan, index: int = 0, rngs: dict[str, list[np.random.Generator]] | None = None) -> "Chunk":
+        """The chunk's learner, task trials and curve, on its trials' generators (``rngs``: others, one per
+        trial of the chunk, e.g. copies of one trial's)."""
         trials = list(plan.chunks[index])
-        rngs = plan.generators(trials)
+        rngs = plan.generators(trials) if rngs is None else rngs
         learner = plan.make_learner(rngs["learner"])
         batch = plan.make_trials(rngs["env"])
         curve = LearningCurve.for_plan(plan, len(trials), learner.exploration_scale().shape[-1])
