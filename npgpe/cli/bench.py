@@ -19,6 +19,9 @@ def add_parser(commands) -> None:
     parser.add_argument("--budget", help="agent steps per run, comma-separated (e.g. 20000,100000)")
     parser.add_argument("--seeds", type=positive_int, help="runs per method, task and budget (held-out seeds)")
     parser.add_argument("--out", type=Path, help="bench directory (results.csv, cells/)")
+    parser.add_argument("--split-runs", type=positive_int, metavar="N",
+                       help="then run N runs (more than --seeds) of each cell whose runs split: at least 10 %% of "
+                            "them end stuck and at least 10 %% do not (docs/LEADERBOARD.md)")
     parser.add_argument("--hparams", type=Path, metavar="FILE.json",
                        help="the tuned hyper-parameter table (default docs/results/leaderboard_hparams.json); "
                             "with --tune: tune the step alone around its choices (the reduced grid)")
@@ -46,7 +49,8 @@ def run(args) -> int:
     run_flags = [flag for flag, value in (("--tasks", args.tasks), ("--methods", args.methods),
                                           ("--budget", args.budget), ("--seeds", args.seeds), ("--out", args.out),
                                           ("--hparams", args.hparams), ("--address", args.address),
-                                          ("--num-cpus", args.num_cpus)) if value is not None]
+                                          ("--num-cpus", args.num_cpus), ("--split-runs", args.split_runs))
+                 if value is not None]
     if args.report is not None:
         if run_flags or args.tune:
             raise UsageError(f"bench: --report reads a finished bench; drop {', '.join(run_flags or ['--tune'])}")
@@ -71,9 +75,11 @@ def run(args) -> int:
                if value is None]
     if missing:
         raise UsageError(f"bench: {', '.join(missing)} required (or --report DIR)")
+    if args.tune and args.split_runs is not None:
+        raise UsageError("bench: --split-runs goes with the held-out bench, not with --tune")
     try:
         run = (functools.partial(bench.tune, around=args.hparams) if args.tune
-               else functools.partial(bench.run_bench, hparams_file=args.hparams))
+               else functools.partial(bench.run_bench, hparams_file=args.hparams, split_runs=args.split_runs))
         report = run(args.tasks, args.methods, args.budget, args.seeds, args.out, address=args.address,
                      num_cpus=args.num_cpus, retries=args.retries, progress=not args.quiet and sys.stderr.isatty())
     except ValueError as error:

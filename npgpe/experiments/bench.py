@@ -60,6 +60,13 @@ TUNED_STEP = tuning.TUNED_STEP
 TUNE_FILE = "hparams.json"
 DEFAULT_HPARAMS = Path(__file__).resolve().parents[2] / "docs" / "results" / "leaderboard_hparams.json"
 BENCH_FILE = "bench.json"
+#: A run "ends stuck" when its normalised final score is below this (5 % of the way from w = 0 to the
+#: reference; a diverged run counts, at −1).
+STUCK = 0.05
+#: A cell's runs *split* when at least this share of them ends on each side of :data:`STUCK` (2 of 20):
+#: a method that sometimes learns and sometimes does not, whose IQM over 20 runs hangs on how many of
+#: each it drew. ``--split-runs N`` gives such a cell N runs instead, the same rule for every method.
+SPLIT_SHARE = 0.1
 
 
 # ----------------------------------------------------------------------------- the cells
@@ -128,16 +135,21 @@ def cells(task_names: list[str], methods: list[str], budgets: list[int], runs: i
 
 
 def run_bench(task_names: str, methods: str, budgets: str, runs: int, out: str | os.PathLike, *,
-        hparams_file: str | os.PathLike | None = None, address: str | None = None, num_cpus: int | None = None,
-        retries: int = 2, progress: bool = False) -> dict[str, Any]:
-    """Run the bench's missing cells into ``out`` (``npgpe.experiments.sweep.run_sweep``); ValueError on bad input, before
-    anything is written. Appends this invocation (cells run, wall time) to ``out/bench.json``."""
+        hparams_file: str | os.PathLike | None = None, split_runs: int | None = None, address: str | None = None,
+        num_cpus: int | None = None, retries: int = 2, progress: bool = False) -> dict[str, Any]:
+    """Run the bench's missing cells into ``out`` (``npgpe.experiments.sweep.run_sweep``); then, with
+    ``split_runs``, each cell whose runs split (:func:`splits`) once more with that many runs (its first
+    ``runs`` are the same runs, bit for bit; the report reads the larger cell). ValueError on bad input,
+    before anything is written. Appends this invocation (cells run, wall time) to ``out/bench.json``."""
 
     chosen_tasks = sweep.parse_names(task_names, "--tasks", list(task_registry.names()))
     chosen = parse_methods(methods)
     chosen_budgets = parse_budgets(budgets)
     hparams = load_hparams(hparams_file)
     configs = cells(chosen_tasks, chosen, chosen_budgets, runs, hparams)
+    if split_runs is not None and (isinstance(split_runs, bool) or not isinstance(split_runs, int)
+                                   or split_runs <= runs):
+        raise ValueError(f"--split-runs must be an integer above --seeds ({runs}), got {split_runs!r}")
     out = Path(out)
     sweep.validate_cells(configs)
     sweep.prepare_out(out)
@@ -145,21 +157,61 @@ def run_bench(task_names: str, methods: str, budgets: str, runs: int, out: str |
         previous = _read_bench(out)
         report = sweep.run_sweep(configs, out, address=address, num_cpus=num_cpus, retries=retries, swept_keys=[],
                                  progress=progress)
-        _write_invocation(out, previous, report, chosen_tasks, chosen, chosen_budgets, runs, hparams, num_cpus)
+        more = _split_cells(configs, report["rows"], out, split_runs) if split_runs else []
+        if more:  # the first cells again (all reused) beside the larger ones, so that results.csv holds both
+            first, report = report, sweep.run_sweep(configs + more, out, address=address, num_cpus=num_cpus,
+                                                    retries=retries, swept_keys=[], progress=progress)
+            wall = first["wall_seconds"] + report["wall_seconds"]
+            report["trial_steps_per_second"] = (first["trial_steps_per_second"] * first["wall_seconds"]
+                                                + report["trial_steps_per_second"] * report["wall_seconds"]) / wall
+            report["wall_seconds"], report["ran"] = wall, first["ran"] + report["ran"]
+            report["reused"] -= len(first["ran"])
+        _write_invocation(out, previous, report, chosen_tasks, chosen, chosen_budgets, runs, hparams, num_cpus,
+                          split_runs, [cell_key(c) for c in more])
     return report
 
 
+def splits(final: np.ndarray) -> bool:
+    """Whether a cell's runs split: at least :data:`SPLIT_SHARE` of its normalised final scores ``final``
+    lie below :data:`STUCK` and at least as many at or above it."""
+    final = np.asarray(final, dtype=float)
+    stuck = int(np.sum(final < STUCK))
+    return min(stuck, len(final) - stuck) >= SPLIT_SHARE * len(final)
+
+
+def cell_key(config) -> str:
+    """A cell's name in the bench's tables: TASK/METHOD at BUDGET."""
+    return f"{config.task}/{config.learner} at {config.steps}"
+
+
+def _split_cells(configs: list, rows: list[dict[str, Any]], out: Path, split_runs: int) -> list:
+    """The configs of the cells whose finished runs split, with ``split_runs`` trials."""
+    levels: dict[str, tuple[float, float]] = {}
+    more = []
+    for config, row in zip(configs, rows):
+        if row["status"] != "done":
+            continue
+        final = _row_scores(row, "final", out)
+        if config.task not in levels:
+            levels[config.task] = reference_levels(config.task)
+        if splits(normalised(final, *levels[config.task])):
+            more.append(sweep.make_config(**{**config.to_json(), "trials": split_runs}))
+    return more
+
+
 def _write_invocation(out: Path, previous, report, chosen_tasks, chosen, chosen_budgets, runs, hparams,
-                      num_cpus) -> None:
+                      num_cpus, split_runs=None, split=()) -> None:
     from npgpe.training.rundir import write_json
 
     invocations = [*previous.get("invocations", []),
                    {"cells_ran": len(report["ran"]), "cells_reused": report["reused"],
                     "wall_seconds": report["wall_seconds"], "trial_steps_per_second": report["trial_steps_per_second"],
                     "num_cpus": num_cpus or os.cpu_count()}]
-    write_json(out / BENCH_FILE, {"tasks": chosen_tasks, "methods": chosen, "budgets": chosen_budgets, "runs": runs,
-                                  "seed": HELD_OUT_SEED, "greedy_steps": GREEDY_STEPS, "hparams": hparams,
-                                  "invocations": invocations})
+    spec = {"tasks": chosen_tasks, "methods": chosen, "budgets": chosen_budgets, "runs": runs,
+            "seed": HELD_OUT_SEED, "greedy_steps": GREEDY_STEPS, "hparams": hparams, "invocations": invocations}
+    if split_runs:
+        spec.update(split_runs=split_runs, split=list(split))
+    write_json(out / BENCH_FILE, spec)
 
 
 # ----------------------------------------------------------------------------- the equal-budget tuning
@@ -184,7 +236,8 @@ def tune_cells(task_names: list[str], methods: list[str], budget: int, trials: i
     return [sweep.make_config(task=task, learner=method, steps=budget, trials=trials, seed=TUNING_SEED,
                               hparams=point, greedy_steps=greedy_steps(task))
             for task in task_names for method in methods
-            for point in (points or {}).get((task, method), tuning_grid(method, task))]
+            for point in (points[(task, method)] if points and (task, method) in points
+                          else tuning_grid(method, task))]
 
 
 def _row_scores(row: dict[str, Any], score: str, out: Path | None) -> list[float]:
@@ -392,16 +445,31 @@ def _read_one(out: str | os.PathLike) -> dict[str, Any]:
             result = json.loads((run_dir / "result.json").read_text())
             with np.load(run_dir / "curves.npz", allow_pickle=False) as curves:
                 curve, steps = curves["window_reward"], curves["steps"]
-            found[key] = {"final": np.asarray(result["final_average_reward_per_trial"], dtype=float),
-                          "greedy": np.asarray(result["greedy_average_reward_per_trial"], dtype=float),
-                          "curve": np.asarray(curve, dtype=float), "steps": np.asarray(steps),
-                          "diverged": bool(result["diverged"] or result["invalid_physics"]),
-                          "hparams": result["hparams"],
-                          # the compute axis (result.json since runs measure it; None before)
-                          "cpu_per_step": result.get("cpu_seconds_per_trial_step")}
+            cell = {"final": np.asarray(result["final_average_reward_per_trial"], dtype=float),
+                    "greedy": np.asarray(result["greedy_average_reward_per_trial"], dtype=float),
+                    "curve": np.asarray(curve, dtype=float), "steps": np.asarray(steps),
+                    "diverged": bool(result["diverged"] or result["invalid_physics"]),
+                    "hparams": result["hparams"],
+                    # the compute axis (result.json since runs measure it; None before)
+                    "cpu_per_step": result.get("cpu_seconds_per_trial_step")}
         except (OSError, ValueError, KeyError, TypeError, AttributeError, RecursionError) as error:
             raise ValueError(f"--report {out}: cannot read {run_dir}: {type(error).__name__}: {error}") from None
+        found[key] = cell if key not in found else _larger(found[key], cell, out, key)
     return {"cells": found, "failed": failed, "spec": spec}
+
+
+def _larger(one: dict[str, Any], other: dict[str, Any], out: Path, key: tuple) -> dict[str, Any]:
+    """Of two cells of one method, task and budget (a cell whose runs split and its rerun with more runs,
+    ``--split-runs``), the one with more runs, once the first runs of both are checked to be the same."""
+    small, large = sorted((one, other), key=lambda c: len(c["final"]))
+    n = len(small["final"])
+    same = small["hparams"] == large["hparams"] and all(
+        np.array_equal(small[s], large[s][:n], equal_nan=True) for s in SCORES)
+    if not same:
+        task, budget, method = key
+        raise ValueError(f"--report {out}: the cells of {task}/{method} at {budget} with {n} and "
+                         f"{len(large['final'])} runs differ in their first {n} runs")
+    return large
 
 
 def read_bench(out: str | os.PathLike | list) -> dict[str, Any]:
@@ -430,11 +498,16 @@ def read_bench(out: str | os.PathLike | list) -> dict[str, Any]:
         for key in ("tasks", "methods", "budgets"):
             spec[key] += [v for v in theirs.get(key, []) if v not in spec[key]]
         spec["runs"].append(theirs.get("runs"))
+        if theirs.get("split_runs"):
+            spec.setdefault("split_runs", []).append(theirs["split_runs"])
+            spec.setdefault("split", []).extend(theirs.get("split", []))
         for task, methods in theirs.get("hparams", {}).items():
             spec["hparams"].setdefault(task, {}).update(methods)
         spec["invocations"] += theirs.get("invocations", [])
     counts = sorted({r for r in spec["runs"] if r is not None}, reverse=True)
     spec["runs"] = counts[0] if len(counts) == 1 else " or ".join(map(str, counts))  # each table's runs column
+    if "split_runs" in spec:
+        spec["split_runs"] = " or ".join(map(str, sorted(set(spec["split_runs"]), reverse=True)))
     return {"cells": cells, "failed": failed, "spec": spec}
 
 
@@ -445,7 +518,7 @@ def normalised(values: np.ndarray, low: float, optimum: float) -> np.ndarray:
     return np.where(np.isfinite(scaled), scaled, -1.0)
 
 
-__all__ = ["EPISODE_LENGTHS", "GREEDY_STEPS", "HELD_OUT_SEED", "REFERENCE_METHOD", "STD_FACTORS", "STEP_FACTORS",
-           "STUDY_VARIANTS", "TUNED_STEP", "TUNING_SEED", "all_methods", "cells", "choose", "load_hparams",
-           "normalised", "parse_budgets", "parse_methods", "read_bench", "reference_levels", "run_bench", "tune",
-           "tune_cells", "tuning_grid", "tuning_score"]
+__all__ = ["EPISODE_LENGTHS", "GREEDY_STEPS", "HELD_OUT_SEED", "REFERENCE_METHOD", "SPLIT_SHARE", "STD_FACTORS",
+           "STEP_FACTORS", "STUCK", "STUDY_VARIANTS", "TUNED_STEP", "TUNING_SEED", "all_methods", "cell_key", "cells",
+           "choose", "load_hparams", "normalised", "parse_budgets", "parse_methods", "read_bench", "reference_levels",
+           "run_bench", "splits", "tune", "tune_cells", "tuning_grid", "tuning_score"]

@@ -271,6 +271,10 @@ def test_all_methods_and_seed_ranges():
     (["--tune", "--tasks", "lqr", "--methods", "npg-w", "--budget", "500", "--seeds", "2", "--hparams", "t.json"],
      "t.json"),
     (["--report", "DIR", "--tune"], "--tune"),
+    (["--tasks", "lqr", "--methods", "npg-w", "--budget", "500", "--seeds", "4", "--split-runs", "4"],
+     "--split-runs"),
+    (["--tune", "--tasks", "lqr", "--methods", "npg-w", "--budget", "500", "--seeds", "2", "--split-runs", "8"],
+     "--split-runs"),
 ])
 def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, argv, named):
     out = tmp_path / "out"
@@ -336,6 +340,70 @@ def test_the_aggregate_covers_the_tasks_run_at_its_budget_and_names_the_methods_
     text = leaderboard.markdown(analysis, {}, tmp_path)
     assert "not run on every task at this budget): npg-u." in text
     assert "All tasks together (lqr, crawler;" in text and "All tasks together (lqr, crawler, crawler3;" in text
+
+
+def test_runs_split_when_a_tenth_or_more_lie_on_each_side_of_the_stuck_line():
+    line = bench.STUCK
+    assert bench.STUCK == 0.05 and bench.SPLIT_SHARE == 0.1
+    for stuck, of, split in ((2, 20, True), (18, 20, True), (1, 20, False), (19, 20, False), (0, 20, False),
+                             (20, 20, False), (1, 5, True), (5, 50, True), (4, 50, False)):
+        final = np.r_[np.full(stuck, line - 1e-9), np.full(of - stuck, line)]  # the line itself is not stuck
+        assert bench.splits(final) is split, (stuck, of)
+    assert bench.splits(np.array([-1.0, -1.0, 0.9, 0.8, 0.7]))  # diverged runs (−1) count as stuck
+
+
+@pytest.mark.heavy
+def test_a_cell_whose_runs_split_gets_more_runs_and_the_report_reads_them(local_ray, tmp_path, monkeypatch, capsys):
+    """``--split-runs``: with the stuck line moved into the middle of NPG(w)'s four LQR runs (so that its
+    runs split, half on each side), the bench runs NPG(w) again with 6 runs, whose first 4 are the
+    4-run cell's bit for bit; the report's table has 6 runs, its aggregate the first 4 of each task."""
+    out, other = tmp_path / "split", tmp_path / "crawler"
+    assert main([*ARGV, "--out", str(out)]) == 0
+    levels = bench.reference_levels("lqr")
+    first = {r["learner"]: bench.normalised(json.loads((out / r["run_dir"] / "result.json").read_text())
+                                            ["final_average_reward_per_trial"], *levels) for r in _rows(out)}
+    line = float(np.median(first["npg-w"]))  # two of its four runs below, two above
+    expected = sorted(m for m, x in first.items() if 2 <= np.sum(x < line) <= 2)  # 25 % each side, by hand
+    assert "npg-w" in expected
+    monkeypatch.setattr(bench, "STUCK", line)
+    monkeypatch.setattr(bench, "SPLIT_SHARE", 0.5)
+    capsys.readouterr()
+    assert main([*ARGV, "--out", str(out), "--split-runs", "6"]) == 0
+    rows = _rows(out)
+    assert sorted((r["learner"], r["trials"]) for r in rows) == \
+        sorted([("npg-w", "4"), ("npg-u", "4")] + [(m, "6") for m in expected])
+    spec = json.loads((out / bench.BENCH_FILE).read_text())
+    assert spec["split_runs"] == 6 and spec["split"] == [f"lqr/{m} at 500" for m in expected]
+    assert [i["cells_ran"] for i in spec["invocations"]] == [2, len(expected)]
+    six = next(r for r in rows if r["learner"] == "npg-w" and r["trials"] == "6")
+    result = json.loads((out / six["run_dir"] / "result.json").read_text())
+    assert bench.normalised(result["final_average_reward_per_trial"][:4], *levels).tolist() == first["npg-w"].tolist()
+    cells = bench.read_bench(out)["cells"]
+    assert len(cells[("lqr", 500, "npg-w")]["final"]) == 6 and len(cells[("lqr", 500, "npg-u")]["final"]) == \
+        (6 if "npg-u" in expected else 4)
+
+    assert main([*ARGV[:2], "crawler", "--methods", "npg-w", *ARGV[5:], "--out", str(other)]) == 0
+    analysis = leaderboard.analyse([out, other], reps=50)
+    overall = analysis["results"][(500, "final")]["overall"]
+    assert overall["runs"]["npg-w"] == "4 × 2 tasks (the first of each)"
+    crawler = bench.normalised(bench.read_bench(other)["cells"][("crawler", 500, "npg-w")]["final"],
+                               *bench.reference_levels("crawler"))
+    pooled = np.concatenate([first["npg-w"], crawler])
+    assert overall["interval"]["npg-w"]["iqm"] == pytest.approx(stats.trim_mean(pooled, 0.25))
+    assert analysis["results"][(500, "final")]["per_task"]["lqr"]["runs"]["npg-w"] == 6
+    text = leaderboard.markdown(analysis, {}, tmp_path)
+    assert "6 where a method's runs split" in text and "lqr/npg-w at 500" in text
+
+    # a rerun runs nothing; a larger cell whose first runs differ from the smaller one's is refused
+    assert main([*ARGV, "--out", str(out), "--split-runs", "6"]) == 0
+    assert [i["cells_ran"] for i in json.loads((out / bench.BENCH_FILE).read_text())["invocations"]][-1] == 0
+    result["final_average_reward_per_trial"][0] += 1e-9
+    (out / six["run_dir"] / "result.json").write_text(json.dumps(result))
+    capsys.readouterr()
+    assert main(["bench", "--report", str(out), "--doc", str(tmp_path / "x.md")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "lqr/npg-w at 500 with 4 and 6 runs differ in their first 4 runs" in err[0], err
+    assert not (tmp_path / "x.md").exists()
 
 
 @pytest.mark.parametrize("damage", ["cell result without a key", "results.csv without a column"])
