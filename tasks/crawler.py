@@ -218,8 +218,11 @@ LEARNER_DEFAULTS = {
     "vpg-w": {"alpha": 1e-3, "init_std": 1.0},
     # fisher_rate κ = 0.01 (beyond the paper): with eq. (3)'s 1/t the Fisher lags the shrinking std and a
     # burst of outsized steps throws a trial off its gait; κ tuned on seed 7 of {0, 1e-3, 1e-2, 3e-2, 0.1},
-    # 12 trials × 100 000 steps (docs/FALLS.md)
-    "npg-u": {"alpha": 0.1, "init_std": 0.2, "fisher_rate": 0.01},
+    # 12 trials × 100 000 steps (docs/FALLS.md). trust_kl δ = 10 (beyond the paper): θ within a KL of 10 of
+    # its anchor of 1 000 steps before; on the held-out seeds 2027 and 4242 (100 trials × 100 000 steps each)
+    # it kept both trials that a burst threw off their gait crawling (falls 5 → 3) and changed the final
+    # reward by +0.0007 ± 0.0008 m/step on each, paired per trial (docs/FALLS.md)
+    "npg-u": {"alpha": 0.1, "init_std": 0.2, "fisher_rate": 0.01, "trust_kl": 10.0},
     "vpg-u": {"alpha": 1e-3, "init_std": 0.2},
     # critic_ridge: at 1e-6 the compatible weights of the saturated sigmoid's vanishing features are
     # unregularised and ‖w‖ runs away (≈ 7000 by 100 000 steps) as the reward declines (docs/HORIZON.md)

@@ -56,10 +56,11 @@ def trials(rngs, model=None, sensor_noise: float = 0.0, time_limit: float = math
 #: (0.0742 and 0.0745); the better is the reference, a lower bound on the controller class's optimum.
 EMPIRICAL_OPTIMUM = 0.07449691987852655
 
-#: The crawler's hyper-parameters, but NPG(u) with the paper's eq. (3): the crawler's forgetting Fisher
-#: (κ = 0.01) was not better here (seed 7, 8 trials × 30 000 steps: final 0.0505 ± 0.0053 against
-#: 0.0562 ± 0.0058 with κ = 0; docs/FALLS.md)
-LEARNER_DEFAULTS = {**crawler.LEARNER_DEFAULTS, "npg-u": {**crawler.LEARNER_DEFAULTS["npg-u"], "fisher_rate": 0.0}}
+#: The crawler's hyper-parameters, but NPG(u) with the paper's eq. (3) and no trust region: the crawler's
+#: forgetting Fisher (κ = 0.01) was not better here (seed 7, 8 trials × 30 000 steps: final 0.0505 ± 0.0053
+#: against 0.0562 ± 0.0058 with κ = 0; docs/FALLS.md), and its trust region was measured with κ = 0.01 only
+LEARNER_DEFAULTS = {**crawler.LEARNER_DEFAULTS,
+                    "npg-u": {**crawler.LEARNER_DEFAULTS["npg-u"], "fisher_rate": 0.0, "trust_kl": 0.0}}
 
 SPEC = tasks.register("crawler3", crawler.task_spec(
     forward, trials, N_LINKS, LEARNER_DEFAULTS, {"empirical_optimum": EMPIRICAL_OPTIMUM},

@@ -53,7 +53,7 @@ NAMES = {"npg-w": "NPG(w)", "npg-u": "NPG(u)", "nac-u": "NAC(u)"}
 COLORS = {"npg-w": "C3", "npg-u": "C0", "nac-u": "C2"}
 OPTIMUM_FILE = ROOT / "docs/results/crawler_optimum.json"
 INPUTS = ("o1", "o2", "1")
-PAPER = {"npg-u": {"fisher_rate": 0.0}}  # the paper's learners: eq. (3) averages with 1/t
+PAPER = {"npg-u": {"fisher_rate": 0.0, "trust_kl": 0.0}}  # the paper's learners: eq. (3) averages with 1/t, no bound
 
 
 def normalised_path(param_path: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -503,6 +503,8 @@ def read_bench(out: str | os.PathLike | list) -> dict[str, Any]:
             spec.setdefault("split", []).extend(theirs.get("split", []))
         for task, methods in theirs.get("hparams", {}).items():
             spec["hparams"].setdefault(task, {}).update(methods)
+            for budget in theirs.get("budgets", []):  # a table per budget: each may be tuned at its own
+                spec.setdefault("hparams_by_budget", {}).setdefault(budget, {}).setdefault(task, {}).update(methods)
         spec["invocations"] += theirs.get("invocations", [])
     counts = sorted({r for r in spec["runs"] if r is not None}, reverse=True)
     spec["runs"] = counts[0] if len(counts) == 1 else " or ".join(map(str, counts))  # each table's runs column

@@ -339,11 +339,13 @@ def markdown(analysis: dict[str, Any], written: dict[str, Path], doc_dir: Path, 
                          for m in analysis["methods"]]
                 lines.append(f"| {task}, {budget} | " + " | ".join(cells) + " |")
         lines += [""] + [f"![{k}]({os.path.relpath(written[k], doc_dir)})" for k in compute] + [""]
-    given = [f"{t}/{m}: {json.dumps(v, sort_keys=True)}" for t, ms in spec.get("hparams", {}).items()
-             for m, v in ms.items() if v and t in analysis["tasks"] and m in analysis["methods"]]
-    lines += ["Hyper-parameters: " + (f"from the table, {'; '.join(given)}; every other method" if given
-                                      else "every method") + " with its registered defaults "
-              "(docs/results/leaderboard_hparams.json says where each was tuned).", ""]
+    tables = spec.get("hparams_by_budget") or {"": spec.get("hparams", {})}
+    for budget, table in sorted(tables.items(), key=lambda item: item[0] if isinstance(item[0], int) else -1):
+        given = [f"{t}/{m}: {json.dumps(v, sort_keys=True)}" for t, ms in table.items()
+                 for m, v in ms.items() if v and t in analysis["tasks"] and m in analysis["methods"]]
+        lines += [f"Hyper-parameters{f' at {budget} steps' if budget != '' else ''}: "
+                  + (f"from the table, {'; '.join(given)}; every other method" if given else "every method")
+                  + " with its registered defaults (the bench's --hparams table says where each was tuned).", ""]
     return "\n".join(lines)
 
 

@@ -340,6 +340,11 @@ def test_the_aggregate_covers_the_tasks_run_at_its_budget_and_names_the_methods_
     text = leaderboard.markdown(analysis, {}, tmp_path)
     assert "not run on every task at this budget): npg-u." in text
     assert "All tasks together (lqr, crawler;" in text and "All tasks together (lqr, crawler, crawler3;" in text
+    # the table of each budget is listed on its own (a budget may be tuned at its own horizon)
+    lines = [line for line in text.splitlines() if line.startswith("Hyper-parameters at ")]
+    assert [line.split(":")[0] for line in lines] == ["Hyper-parameters at 300 steps", "Hyper-parameters at 500 steps"]
+    tuned = json.dumps(bench.load_hparams()["lqr"]["npg-w"], sort_keys=True)
+    assert all(f"lqr/npg-w: {tuned}" in line for line in lines)
 
 
 def test_runs_split_when_a_tenth_or_more_lie_on_each_side_of_the_stuck_line():

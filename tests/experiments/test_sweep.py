@@ -181,8 +181,8 @@ def test_a_neutral_option_at_its_default_is_no_part_of_a_cells_identity():
 
     from npgpe.training.api import resolved_config
 
-    config = sweep.make_config(task="crawler", learner="npg-u", steps=100, seed=3, hparams={"alpha": 0.1})
-    explicit = sweep.make_config(task="crawler", learner="npg-u", steps=100, seed=3,
+    config = sweep.make_config(task="lqr", learner="npg-u", steps=100, seed=3, hparams={"alpha": 0.1})
+    explicit = sweep.make_config(task="lqr", learner="npg-u", steps=100, seed=3,
                                  hparams={"alpha": 0.1, "trust_kl": 0.0, "trust_window": 1000})
     form = resolved_config(config.to_json())
     form.pop("workers")
@@ -191,7 +191,7 @@ def test_a_neutral_option_at_its_default_is_no_part_of_a_cells_identity():
     form["agent"] = form.pop("learner")
     before = hashlib.sha256(json.dumps(form, sort_keys=True).encode()).hexdigest()
     assert sweep.cell_id(config) == sweep.cell_id(explicit) == before
-    bounded = sweep.make_config(task="crawler", learner="npg-u", steps=100, seed=3,
+    bounded = sweep.make_config(task="lqr", learner="npg-u", steps=100, seed=3,
                                 hparams={"alpha": 0.1, "trust_kl": 0.5})
     assert sweep.cell_id(bounded) != before
     # trust_window is neutral only while the region is off: with δ > 0 it is part of the identity

@@ -66,10 +66,10 @@ def test_another_runs_parts_and_bad_input_are_one_line(tmp_path):
 @pytest.mark.heavy
 def test_a_measurement_made_before_a_neutral_option_existed_resumes(tmp_path):
     """config.json written without NPG(u)'s trust region (its keys dropped, as before they existed): the same
-    command finds its parts; with the option set it is another run."""
+    command with the region off (the default then) finds its parts; with the option set it is another run."""
     out = tmp_path / "falls"
     args = ["--learner", "npg-u", "--trials", "2", "--steps", "40", "--window", "20", "--part-size", "1",
-            "--out", str(out)]
+            "--out", str(out), "--set", "trust_kl=0"]
     assert _falls(*args).returncode == 0
     config = json.loads((out / "config.json").read_text())
     for key in ("trust_kl", "trust_window"):

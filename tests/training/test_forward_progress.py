@@ -186,12 +186,13 @@ def test_npgw_reaches_riccati_gain_before_vpgu():
 
 
 # ----------------------------------------------------------------------------- the README run's fall (docs/FALLS.md)
-def _window_rewards_of_one_trial(trial: int, hparams: dict, steps: int) -> np.ndarray:
+def _window_rewards_of_one_trial(trial: int, hparams: dict, steps: int, seed: int = 0, trials: int = 4,
+                                 window: int = 300) -> np.ndarray:
     from dataclasses import replace
 
     from npgpe.training import Plan, train_chunk
-    config = RunConfig(task="crawler", learner="npg-u", steps=steps, trials=4, seed=0, hparams=hparams, workers=1,
-                       window=300, greedy_steps=0)  # the README run's trials and windows, shorter
+    config = RunConfig(task="crawler", learner="npg-u", steps=steps, trials=trials, seed=seed, hparams=hparams,
+                       workers=1, window=window, greedy_steps=0)  # default: the README run's trials and windows
     plan = replace(Plan.resolve(config), chunks=((trial,),))  # one trial alone, on its own generators
     return np.asarray(train_chunk(plan)["window_reward"])[0]
 
@@ -206,7 +207,17 @@ def _fell(reward: np.ndarray) -> bool:
 def test_the_readme_runs_fallen_trial_keeps_its_gait_with_the_forgetting_fisher():
     """Seed 0, trial 3 of the README's run: with the paper's eq. (3) (κ = 0) it crawls at ≈ 0.04 m/step
     and falls to a standstill at 19 500 steps; with the crawler default κ = 0.01 it keeps crawling."""
-    paper = _window_rewards_of_one_trial(3, {"fisher_rate": 0.0}, 21000)
+    paper = _window_rewards_of_one_trial(3, {"fisher_rate": 0.0, "trust_kl": 0.0}, 21000)
     assert _fell(paper), paper
     default = _window_rewards_of_one_trial(3, {}, 21000)
     assert not _fell(default) and default[-10:].mean() > 0.03, default
+
+
+@pytest.mark.heavy
+def test_a_burst_that_threw_a_held_out_trial_off_its_gait_is_stopped_by_the_trust_region():
+    """Seed 2027, trial 64 of 100 (docs/FALLS.md): with κ = 0.01 and no bound a burst of updates (window KL
+    43) throws it off its gait at 13 000 steps; with the crawler default δ = 10 it keeps crawling."""
+    unbounded = _window_rewards_of_one_trial(64, {"trust_kl": 0.0}, 16000, seed=2027, trials=100, window=1000)
+    assert _fell(unbounded), unbounded
+    default = _window_rewards_of_one_trial(64, {}, 16000, seed=2027, trials=100, window=1000)
+    assert not _fell(default) and default[-3:].mean() > 0.03, default
