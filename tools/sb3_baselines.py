@@ -4,6 +4,7 @@
     python tools/sb3_baselines.py [--tasks crawler lqr] [--algos ppo sac] [--steps 20000] [--seeds 0 1 ...]
                                   [--hparams KEY=VALUE ...] [--torch-threads 1] [--json PATH] [--record PATH]
     python tools/sb3_baselines.py --tune DIR [--runs 4] [--reduced] ...      # the learning-rate tuning
+    python tools/sb3_baselines.py --tune DIR --around TUNED/hparams.json --steps 100000 ...  # at another budget
     python tools/sb3_baselines.py --bench DIR [--runs 20] [--tuned DIR/hparams.json] ...
     python tools/sb3_baselines.py --bench DIR --implementation sbx ...   # SBX's port (pip install -e ".[sbx]")
     python tools/sb3_baselines.py --score MODEL.zip --tasks crawler --algos ppo [--seeds 0] [--greedy-steps N]
@@ -30,7 +31,9 @@ evaluation stream; the learning curve is the training reward per window of steps
 same extension rounds toward an edge, the choice the best lower quartile of the runs' final average
 reward): nine rates a quarter decade apart around SB3's default 3e-4 (3e-5 ... 3e-3), written to
 DIR/hparams.json (``--reduced``: three, 9.49e-5, 3e-4 and 9.49e-4, extended in half decades; the table
-says ``reduced``); ``--bench DIR --tuned TUNE_DIR/hparams.json`` then
+says ``reduced``; ``--around TABLE``: the three rates half a decade apart around each entry's rate in TABLE, a
+tuning at another budget, as ``npgpe bench --tune --hparams`` tunes the step around it; labelled reduced
+as well); ``--bench DIR --tuned TUNE_DIR/hparams.json`` then
 runs the held-out cells with it. Both resume: a finished cell is read back, not rerun.
 
 ``--implementation sbx`` runs SBX's SAC or PPO (the JAX port of SB3, the same defaults, one XLA thread per
@@ -294,17 +297,32 @@ def learning_rates(reduced: bool = False) -> list[float]:
     return list((REDUCED_RATES if reduced else LEARNING_RATES).values)
 
 
+def rate_axis(reduced: bool = False, around: float | None = None) -> tuning.Axis:
+    """The learning-rate axis: nine rates, three (``reduced``), or with ``around`` (a rate chosen at another
+    budget) the reduced grid of ``npgpe bench --tune --hparams``: that rate × 10^{−½, 0, ½}, within the
+    same bounds."""
+    if around is None:
+        return REDUCED_RATES if reduced else LEARNING_RATES
+    return tuning.Axis("learning_rate", around, 10 ** 0.5, REDUCED_RATES.low, REDUCED_RATES.high, digits=3)
+
+
 def tune(out: Path, task_names: list[str], algorithms: list[str], steps: int, runs: int, hparams: dict,
-         torch_threads: int, implementation: str = "sb3", reduced: bool = False) -> dict:
+         torch_threads: int, implementation: str = "sb3", reduced: bool = False,
+         around: dict | None = None, around_source: str | None = None) -> dict:
     """The learning-rate tuning on the tuning seed (resumable, one cell per grid point), and its table:
     for each task and algorithm the rate with the highest lower quartile of its runs' final average
-    reward after the nine rates (``reduced``: the three of :data:`REDUCED_RATES`) and ``tuning.ROUNDS``
-    extension rounds (the rule of ``npgpe bench --tune``), written to ``out``/hparams.json in ``npgpe
-    bench --hparams``' format."""
-    axis = REDUCED_RATES if reduced else LEARNING_RATES
+    reward after the nine rates (``reduced``: the three of :data:`REDUCED_RATES`; ``around``, task →
+    method → hyper-parameters chosen at another budget: the three around its rate, :func:`rate_axis`) and
+    ``tuning.ROUNDS`` extension rounds (the rule of ``npgpe bench --tune``), written to ``out``/hparams.json
+    in ``npgpe bench --hparams``' format."""
+    reduced = reduced or around is not None
     table: dict[str, dict] = {}
     for task in task_names:
         for algorithm in algorithms:
+            centre = None if around is None else \
+                around.get(task, {}).get(method_name(algorithm, implementation), {}).get("learning_rate",
+                                                                                          SB3_LEARNING_RATE)
+            axis = rate_axis(reduced, centre)
             results: dict[float, dict] = {}
 
             def run(rate):
@@ -334,16 +352,19 @@ def tune(out: Path, task_names: list[str], algorithms: list[str], steps: int, ru
                 "tuning_final_lower_quartile": tuning.lower_quartiles(points)[rates.index(best)],
                 "tuning_final_average_reward": results[best]["final_average_reward"],
                 "axes": {"learning_rate": state},
-                "source": f"tools/sb3_baselines.py --tune{' --reduced' if reduced else ''} --implementation "
-                          f"{implementation}: best lower quartile of the final average reward of {len(results)} "
-                          f"learning rates x {runs} runs x {steps} steps on seed {bench.TUNING_SEED}",
+                "source": f"tools/sb3_baselines.py --tune"
+                          + (f" --around {around_source}" if around is not None else " --reduced" if reduced else "")
+                          + f" --implementation {implementation}: best lower quartile of the final average reward of "
+                          f"{len(results)} learning rates x {runs} runs x {steps} steps on seed {bench.TUNING_SEED}",
                 "implementation": implementation, "reduced": reduced,
+                **({"around": {"learning_rate": centre, "from": around_source}} if around is not None else {}),
                 "grid": {f"{rate:g}": r["final_average_reward"] for rate, r in results.items()}}
     doc = {"description": "Learning rates of Stable-Baselines3's algorithms per task, chosen by "
                           "tools/sb3_baselines.py --tune with the leaderboard's tuning rule (docs/LEADERBOARD.md)",
            "tuning": {"seed": bench.TUNING_SEED, "budget": steps, "trials": runs,
-                      "learning_rates": learning_rates(reduced), "reduced": reduced, "rounds": tuning.ROUNDS,
-                      "quantile": tuning.QUANTILE},
+                      "learning_rates": learning_rates(reduced) if around is None else "around each entry's",
+                      "reduced": reduced, "rounds": tuning.ROUNDS, "quantile": tuning.QUANTILE,
+                      **({"around": around_source} if around is not None else {})},
            "tasks": _merged(out / bench.TUNE_FILE, "tasks", table)}
     write_json(out / bench.TUNE_FILE, doc)
     return doc
@@ -420,6 +441,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="tune the learning rate on the leaderboard's tuning seed, into this directory")
     parser.add_argument("--reduced", action="store_true",
                         help="with --tune: three learning rates half a decade apart instead of nine (labelled reduced)")
+    parser.add_argument("--around", type=Path, metavar="FILE",
+                        help="with --tune: the three rates half a decade apart around each task's and algorithm's "
+                             "rate in FILE (a --tune's hparams.json at another budget; labelled reduced)")
     parser.add_argument("--tuned", type=Path, metavar="FILE",
                         help="with --bench: per-task hyper-parameters from a --tune's hparams.json")
     parser.add_argument("--score", type=Path, metavar="MODEL",
@@ -466,9 +490,24 @@ def main(argv: list[str] | None = None) -> int:
     if (args.bench is not None or args.tune is not None) and (args.record is not None or (args.runs or 1) < 1):
         print("error: --bench and --tune take a positive --runs and no --record", file=sys.stderr)
         return 2
-    if args.reduced and args.tune is None:
-        print("error: --reduced goes with --tune", file=sys.stderr)
+    if (args.reduced or args.around is not None) and args.tune is None:
+        print(f"error: {'--reduced' if args.reduced else '--around'} goes with --tune", file=sys.stderr)
         return 2
+    around = None
+    if args.around is not None:
+        try:
+            around = bench.load_hparams(args.around)
+        except ValueError as error:
+            print(f"error: {str(error).replace('--hparams', '--around', 1)}", file=sys.stderr)
+            return 2
+        bad = [f"{t}/{m}: {h['learning_rate']!r}" for t, ms in around.items() for m, h in ms.items()
+               if "learning_rate" in h and not (isinstance(h["learning_rate"], (int, float))
+                                                 and not isinstance(h["learning_rate"], bool)
+                                                 and REDUCED_RATES.contains(h["learning_rate"]))]
+        if bad:
+            print(f"error: --around {args.around}: learning rates outside [{REDUCED_RATES.low:g}, "
+                  f"{REDUCED_RATES.high:g}]: {', '.join(bad)}", file=sys.stderr)
+            return 2
     if args.tuned is not None and args.bench is None:
         print("error: --tuned goes with --bench", file=sys.stderr)
         return 2
@@ -487,7 +526,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             with writer_lock.held(args.tune):  # one writer, as for npgpe bench's directories
                 tune(args.tune, args.tasks, args.algos, args.steps, args.runs or 4, hparams, args.torch_threads,
-                     args.implementation, args.reduced)
+                     args.implementation, args.reduced, around, None if around is None else str(args.around))
         except writer_lock.DirectoryBusy as error:
             print(f"error: {error}", file=sys.stderr)
             return 2

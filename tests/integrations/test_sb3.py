@@ -278,6 +278,34 @@ def test_the_reduced_learning_rate_tuning_runs_three_rates_half_a_decade_apart_a
     assert refused.returncode == 2 and "--reduced goes with --tune" in refused.stderr
 
 
+def test_tuning_around_a_rate_chosen_at_another_budget_runs_the_reduced_grid_about_it(tmp_path):
+    """--tune --around TABLE (the 100 000-step column's tuning, as ``npgpe bench --tune --hparams``): the
+    chosen rate × 10^{−½, 0, ½}, extended along that lattice; the entry says reduced and around what."""
+    from npgpe.experiments import bench, tuning
+
+    table = tmp_path / "at-20k.json"
+    table.write_text(json.dumps({"tasks": {"lqr": {"ppo": {"hparams": {"learning_rate": 1e-3}}}}}))
+    tune_dir = tmp_path / "tune"
+    args = [sys.executable, str(ROOT / "tools" / "sb3_baselines.py"), "--tasks", "lqr", "--algos", "ppo",
+            "--steps", "300", "--runs", "2", "--hparams", "n_steps=64", "batch_size=32", "n_epochs=1"]
+    assert subprocess.run([*args, "--tune", str(tune_dir), "--around", str(table)], cwd=ROOT,
+                          timeout=600).returncode == 0
+    rates = sorted(json.loads((c / "result.json").read_text())["hparams"]["learning_rate"]
+                   for c in (tune_dir / "cells").glob(f"lqr-ppo-lr*-seed{bench.TUNING_SEED}-300"))
+    lattice = [float(f"{1e-3 * 10 ** (k / 2):.3g}") for k in range(-4, 5)]
+    assert {3.16e-4, 1e-3, 3.16e-3} <= set(rates) and set(rates) <= set(lattice)
+    assert len(rates) <= 3 + tuning.ROUNDS
+    entry = json.loads((tune_dir / "hparams.json").read_text())["tasks"]["lqr"]["ppo"]
+    assert entry["reduced"] is True and entry["around"] == {"learning_rate": 1e-3, "from": str(table)}
+    assert f"--around {table}" in entry["source"] and entry["hparams"]["learning_rate"] in rates
+    table.write_text(json.dumps({"tasks": {"lqr": {"ppo": {"hparams": {"learning_rate": -1}}}}}))
+    for extra, named in ((["--tune", str(tmp_path / "t2"), "--around", str(table)], "learning rates outside"),
+                         (["--around", str(table)], "--around goes with --tune")):
+        refused = subprocess.run([*args, *extra], cwd=ROOT, capture_output=True, text=True, timeout=120)
+        assert refused.returncode == 2 and named in refused.stderr and refused.stderr.count("\n") == 1, refused.stderr
+    assert not (tmp_path / "t2" / "hparams.json").exists()
+
+
 def _sac_bench(out: Path, implementation: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, str(ROOT / "tools" / "sb3_baselines.py"), "--tasks", "lqr", "--algos",
                            "sac", "--steps", "150", "--bench", str(out), "--runs", "2", "--hparams", "learning_starts=50",
