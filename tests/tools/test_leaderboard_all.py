@@ -1,0 +1,70 @@
+"""tools/leaderboard_all.py: the leaderboard's stages as one command; each budget's bench reads the table
+tuned at that budget, each later budget is tuned around the first's choices, a rerun runs nothing, and bad
+input is one line and exit 2 before anything is written."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+TOOL = [sys.executable, str(ROOT / "tools" / "leaderboard_all.py")]
+
+
+def _run(*args, timeout=900):
+    return subprocess.run([*TOOL, *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+
+
+def test_the_stages_chain_each_budgets_table_into_its_bench(tmp_path):
+    done = _run("--out", str(tmp_path / "board"), "--no-sb3", "--budgets", "300,500", "--dry-run")
+    assert done.returncode == 0, done.stderr
+    stages = dict(line.split(": ", 1) for line in done.stdout.splitlines())
+    assert list(stages) == ["tune300", "tune500", "bench300", "bench500", "report"]
+    board = tmp_path / "board"
+    assert "--hparams" not in stages["tune300"].split()
+    assert f"--hparams {board / 'tune300' / 'hparams.json'}" in stages["tune500"]
+    for budget in (300, 500):
+        assert f"--budget {budget} --seeds 20 --split-runs 50 --hparams {board / f'tune{budget}' / 'hparams.json'}" \
+            in stages[f"bench{budget}"]
+    assert stages["report"].endswith(f"--report {board / 'bench300'} {board / 'bench500'} --doc "
+                                     f"{ROOT / 'docs' / 'LEADERBOARD.md'}")
+    assert not board.exists()
+
+
+@pytest.mark.parametrize("args, named", [
+    (["--runs", "0"], "--runs"), (["--runs", "5", "--split-runs", "5"], "--split-runs"),
+    (["--tasks", "mars"], "mars"), (["--budgets", "300,x"], "--budgets"), (["--budgets", "300,300"], "--budgets"),
+    (["--budgets", "300,500", "--sac-budgets", "500"], "--sac-budgets"),
+])
+def test_bad_input_is_one_line_and_exit_2(tmp_path, args, named):
+    done = _run("--out", str(tmp_path / "board"), "--no-sb3", *args)
+    assert done.returncode == 2 and named in done.stderr and len(done.stderr.strip().splitlines()) == 1, done.stderr
+    assert not (tmp_path / "board").exists()
+
+
+@pytest.mark.heavy
+def test_a_tiny_board_runs_end_to_end_and_resumes(tmp_path):
+    board, doc = tmp_path / "board", tmp_path / "LEADERBOARD.md"
+    args = ["--out", str(board), "--no-sb3", "--tasks", "lqr", "--methods", "npg-w", "--budgets", "300,500",
+            "--runs", "2", "--split-runs", "3", "--num-cpus", "1", "--doc", str(doc)]
+    done = _run(*args)
+    assert done.returncode == 0, done.stderr[-2000:]
+    first = json.loads((board / "tune300" / "hparams.json").read_text())["tasks"]["lqr"]["npg-w"]
+    second = json.loads((board / "tune500" / "hparams.json").read_text())["tasks"]["lqr"]["npg-w"]
+    # the later budget: the step around the first's choice, the exploration held at it
+    assert second["hparams"]["init_std"] == first["hparams"]["init_std"] and second["axes"]["init_std"] == "held"
+    for budget, entry in ((300, first), (500, second)):
+        spec = json.loads((board / f"bench{budget}" / "bench.json").read_text())
+        assert spec["hparams"]["lqr"]["npg-w"] == entry["hparams"] and spec["split_runs"] == 3
+    text = doc.read_text()
+    assert "### Budget 300, final score" in text and "### Budget 500, final score" in text
+    again = _run(*args)
+    tables = text.split("### Budget 300", 1)[1]  # the tables: the same runs; the wall-time line above counts on
+    assert again.returncode == 0 and doc.read_text().split("### Budget 300", 1)[1] == tables
+    for budget in (300, 500):
+        invocations = json.loads((board / f"bench{budget}" / "bench.json").read_text())["invocations"]
+        assert invocations[-1]["cells_ran"] == 0

@@ -1,0 +1,172 @@
+"""The whole leaderboard, tuning included, as one resumable command (docs/LEADERBOARD.md, "Regenerating").
+
+    python tools/leaderboard_all.py --out runs/board [--tasks crawler,crawler3,lqr] [--runs 20] [--split-runs 50]
+        [--sb3-runs 20] [--sac-runs 20] [--sac-budgets 20000] [--no-sb3] [--num-cpus N] [--address HOST:PORT]
+        [--budgets 20000,100000] [--methods all] [--doc docs/LEADERBOARD.md] [--dry-run]
+
+Runs, in two lanes side by side, the commands that docs/LEADERBOARD.md gives one by one; each resumes by
+itself (a finished cell is read back, never rerun), so this command, started again, goes on where it stopped:
+
+- lane 1, ``npgpe bench`` on Ray (``--num-cpus``, default all cores but the one lane 2 takes; or a cluster,
+  ``--address``): the 20 000-step tuning (the 3 × 3 grids and two extension rounds), the 100 000-step
+  tuning (the reduced grid around the 20 000-step choices), then the held-out bench at each budget with
+  its own table (``--runs`` runs, ``--split-runs`` where a cell's runs split);
+- lane 2, tools/sb3_baselines.py, one process (PPO and SAC, one torch thread each): PPO's nine-rate tuning
+  at 20 000 steps, SAC's reduced three-rate tuning there, each tuned again around its choice at 100 000
+  steps, and their held-out cells (``--sb3-runs`` / ``--sac-runs``);
+- then ``npgpe bench --report`` over every bench directory, into ``--doc``.
+
+``--dry-run`` prints the commands and runs nothing. Bad input is one line and exit 2; an interrupt stops
+the lane's command (the finished cells are kept) and exits 130.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shlex
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+BUDGETS = "20000,100000"  # the first tuned on the full grid, each later one on the reduced grid around it
+TUNING_RUNS = 4  # trials per tuning point, every method
+
+
+def lanes(args) -> tuple[list[tuple[str, list[str]]], list[tuple[str, list[str]]], list[str]]:
+    """(lane 1's stages, lane 2's stages, the report's command): each stage (name, argv)."""
+    out, tasks_, budgets = args.out, args.tasks, args.budgets
+    npgpe = [args.python, "-m", "npgpe.cli", "bench"]
+    where = (["--address", args.address] if args.address else []) + \
+        (["--num-cpus", str(args.num_cpus)] if args.num_cpus else []) + ["--quiet"]
+    first = budgets[0]
+    lane1 = [(f"tune{b}", [*npgpe, "--tune", "--tasks", tasks_, "--methods", args.methods, "--budget", str(b),
+                           "--seeds", str(TUNING_RUNS),
+                           *([] if b == first else ["--hparams", str(out / f"tune{first}" / "hparams.json")]),
+                           "--out", str(out / f"tune{b}"), *where]) for b in budgets]
+    lane1 += [(f"bench{b}", [*npgpe, "--tasks", tasks_, "--methods", args.methods, "--budget", str(b), "--seeds",
+                             str(args.runs), "--split-runs", str(args.split_runs), "--hparams",
+                             str(out / f"tune{b}" / "hparams.json"), "--out", str(out / f"bench{b}"), *where])
+              for b in budgets]
+    lane2: list[tuple[str, list[str]]] = []
+    benches = [out / f"bench{b}" for b in budgets]
+    if not args.no_sb3:
+        sb3 = [args.python, str(ROOT / "tools" / "sb3_baselines.py"), "--tasks", *tasks_.split(","),
+               *(["--hparams", *args.sb3_hparams] if args.sb3_hparams else [])]
+        for algo, runs, reduced, its_budgets in (("ppo", args.sb3_runs, [], budgets),
+                                                 ("sac", args.sac_runs, ["--reduced"], args.sac_budgets)):
+            for b in its_budgets:
+                grid = reduced if b == first else ["--around", str(out / f"{algo}-tune{first}" / "hparams.json")]
+                lane2.append((f"{algo}-tune{b}", [*sb3, "--algos", algo, "--steps", str(b), "--runs",
+                                                  str(TUNING_RUNS), "--tune", str(out / f"{algo}-tune{b}"), *grid]))
+            for b in its_budgets:
+                lane2.append((f"{algo}-bench{b}", [*sb3, "--algos", algo, "--steps", str(b), "--runs", str(runs),
+                                                   "--bench", str(out / f"{algo}-bench{b}"), "--tuned",
+                                                   str(out / f"{algo}-tune{b}" / "hparams.json")]))
+                benches.append(out / f"{algo}-bench{b}")
+    report = [*npgpe, "--report", *map(str, benches), "--doc", str(args.doc)]
+    return lane1, lane2, report
+
+
+def run_lane(stages: list[tuple[str, list[str]]], status: dict, key: str) -> None:
+    """Run ``stages`` in order; ``status[key]`` ends as None (all done) or the first failing stage's
+    (name, return code)."""
+    for name, argv in stages:
+        print(f"leaderboard_all: {name}: {shlex.join(argv)}", file=sys.stderr, flush=True)
+        code = subprocess.run(argv, cwd=ROOT).returncode
+        if code != 0:
+            status[key] = (name, code)
+            return
+    status[key] = None
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", type=Path, required=True, help="one directory for every stage's output")
+    parser.add_argument("--tasks", default="crawler,crawler3,lqr")
+    parser.add_argument("--methods", default="all", help="npgpe bench's methods (all: every registered learner)")
+    parser.add_argument("--budgets", default=BUDGETS, help="agent steps per run, comma-separated: the first tuned "
+                                                           "on the full grid, each other around its choices")
+    parser.add_argument("--sb3-hparams", nargs="+", default=[], metavar="KEY=VALUE", help=argparse.SUPPRESS)
+    parser.add_argument("--runs", type=int, default=20, help="held-out runs per method, task and budget")
+    parser.add_argument("--split-runs", type=int, default=50, help="runs where a cell's runs split")
+    parser.add_argument("--sb3-runs", type=int, default=20, help="PPO's held-out runs per task and budget")
+    parser.add_argument("--sac-runs", type=int, default=20, help="SAC's held-out runs per task and budget")
+    parser.add_argument("--sac-budgets", default=None, help="SAC's budgets, a part of --budgets that starts with its "
+                                                            "first (default: all; SAC costs ~30 ms per agent step)")
+    parser.add_argument("--no-sb3", action="store_true", help="leave PPO and SAC out (no torch needed)")
+    parser.add_argument("--num-cpus", type=int, default=None, help="lane 1's local Ray CPUs (default: all cores "
+                                                                   "but one while lane 2 runs)")
+    parser.add_argument("--address", default=None, help="lane 1 on this Ray cluster (auto or HOST:PORT)")
+    parser.add_argument("--doc", type=Path, default=ROOT / "docs" / "LEADERBOARD.md")
+    parser.add_argument("--python", default=sys.executable, help=argparse.SUPPRESS)
+    parser.add_argument("--dry-run", action="store_true", help="print the commands, run nothing")
+    args = parser.parse_args(argv)
+    args.out, args.doc = args.out.resolve(), args.doc.resolve()  # the stages run from the project's root
+    for flag in ("runs", "split_runs", "sb3_runs", "sac_runs"):
+        if getattr(args, flag) < 1:
+            parser.exit(2, f"error: --{flag.replace('_', '-')} must be a positive integer, got {getattr(args, flag)}\n")
+    try:
+        args.budgets = [int(b) for b in str(args.budgets).split(",")]
+    except ValueError:
+        args.budgets = []
+    if not args.budgets or min(args.budgets) < 1 or len(set(args.budgets)) != len(args.budgets):
+        parser.exit(2, f"error: --budgets expects distinct positive integers, e.g. 20000,100000\n")
+    try:
+        args.sac_budgets = args.budgets if args.sac_budgets is None else [int(b) for b in args.sac_budgets.split(",")]
+    except ValueError:
+        args.sac_budgets = []
+    if not args.sac_budgets or args.sac_budgets[0] != args.budgets[0] or not set(args.sac_budgets) <= set(args.budgets):
+        parser.exit(2, "error: --sac-budgets must be some of --budgets, starting with its first (where SAC is "
+                       "tuned on its own grid)\n")
+    if args.split_runs <= args.runs:
+        parser.exit(2, f"error: --split-runs ({args.split_runs}) must be above --runs ({args.runs})\n")
+    if args.num_cpus is not None and args.num_cpus < 1:
+        parser.exit(2, f"error: --num-cpus must be a positive integer, got {args.num_cpus}\n")
+    import tasks
+
+    unknown = [t for t in args.tasks.split(",") if t not in tasks.names()]
+    if unknown:
+        parser.exit(2, f"error: unknown task {unknown[0]!r}; known: {', '.join(tasks.names())}\n")
+    if not args.no_sb3:
+        import importlib.util
+
+        if importlib.util.find_spec("stable_baselines3") is None:
+            parser.exit(2, 'error: PPO and SAC need Stable-Baselines3 (pip install -e ".[baselines]"); or --no-sb3\n')
+        if args.num_cpus is None and args.address is None:
+            args.num_cpus = max(1, (os.cpu_count() or 2) - 1)
+    lane1, lane2, report = lanes(args)
+    if args.dry_run:
+        for name, command in [*lane1, *lane2, ("report", report)]:
+            print(f"{name}: {shlex.join(command)}")
+        return 0
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        parser.exit(2, f"error: cannot write --out {args.out}: {error.strerror or error}\n")
+    status: dict = {}
+    threads = [threading.Thread(target=run_lane, args=(stages, status, key), daemon=True)
+               for key, stages in (("lane 1", lane1), ("lane 2", lane2)) if stages]
+    try:
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            while thread.is_alive():
+                thread.join(timeout=1.0)
+    except KeyboardInterrupt:  # the children got the same SIGINT and stop after their finished cells
+        print(f"leaderboard_all: interrupted; the finished cells are kept, the same command goes on", file=sys.stderr)
+        return 130
+    failed = {k: v for k, v in status.items() if v is not None}
+    if failed:
+        print("leaderboard_all: " + "; ".join(f"{k} stopped at {name} (exit {code})" for k, (name, code)
+                                              in failed.items()) + "; the same command goes on from there",
+              file=sys.stderr)
+        return 1
+    print(f"leaderboard_all: report: {shlex.join(report)}", file=sys.stderr, flush=True)
+    return subprocess.run(report, cwd=ROOT).returncode
+
+
+if __name__ == "__main__":
+    sys.exit(main())
