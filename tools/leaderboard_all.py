@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import os
 import shlex
+import signal
 import subprocess
 import sys
 import threading
@@ -66,20 +67,52 @@ def lanes(args) -> tuple[list[tuple[str, list[str]]], list[tuple[str, list[str]]
                                                    "--bench", str(out / f"{algo}-bench{b}"), "--tuned",
                                                    str(out / f"{algo}-tune{b}" / "hparams.json")]))
                 benches.append(out / f"{algo}-bench{b}")
-    report = [*npgpe, "--report", *map(str, benches), "--doc", str(args.doc)]
+    report = [*npgpe, "--report", *map(str, benches), "--doc", str(args.doc), *label(args)]
     return lane1, lane2, report
 
 
-def run_lane(stages: list[tuple[str, list[str]]], status: dict, key: str) -> None:
+def label(args) -> list[str]:
+    """The report's --label: where PPO's and SAC's rows follow a reduced protocol, and how."""
+    notes = []
+    if args.no_sb3:
+        notes.append("PPO and SAC not run")
+    else:
+        if args.sb3_runs != args.runs:
+            notes.append(f"PPO: {args.sb3_runs} held-out runs")
+        missing = [str(b) for b in args.budgets if b not in args.sac_budgets]
+        notes.append("SAC: its learning rate tuned on 3 points (--reduced) at " f"{args.sac_budgets[0]} steps"
+                     + (f", {args.sac_runs} held-out runs" if args.sac_runs != args.runs else "")
+                     + (f", not run at {', '.join(missing)} steps (cost)" if missing else ""))
+        notes.append("PPO and SAC: their fixed runs, no --split-runs")
+    return ["--label", "Reduced protocol rows: " + "; ".join(notes)]
+
+
+def run_lane(stages: list[tuple[str, list[str]]], status: dict, key: str, running: dict) -> None:
     """Run ``stages`` in order; ``status[key]`` ends as None (all done) or the first failing stage's
-    (name, return code)."""
+    (name, return code); ``running[key]`` is the stage's process while it runs."""
     for name, argv in stages:
-        print(f"leaderboard_all: {name}: {shlex.join(argv)}", file=sys.stderr, flush=True)
-        code = subprocess.run(argv, cwd=ROOT).returncode
+        print(f"leaderboard_all: {key}: {name}: {shlex.join(argv)}", file=sys.stderr, flush=True)
+        # a session of its own: an interrupt reaches it once, forwarded by _stop, not twice from the terminal
+        running[key] = process = subprocess.Popen(argv, cwd=ROOT, start_new_session=True)
+        code = process.wait()
         if code != 0:
             status[key] = (name, code)
+            print(f"leaderboard_all: {key} stopped at {name} (exit {code}); the other lane goes on", file=sys.stderr,
+                  flush=True)
             return
     status[key] = None
+
+
+def _stop(running: dict) -> None:
+    """Stop the lanes' running commands as Ctrl-C would (each keeps its finished cells), then wait."""
+    live = [p for p in running.values() if p.poll() is None]
+    for process in live:
+        process.send_signal(signal.SIGINT)
+    for process in live:
+        try:
+            process.wait(timeout=120)
+        except subprocess.TimeoutExpired:
+            process.kill()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -126,14 +159,17 @@ def main(argv: list[str] | None = None) -> int:
     if args.num_cpus is not None and args.num_cpus < 1:
         parser.exit(2, f"error: --num-cpus must be a positive integer, got {args.num_cpus}\n")
     import tasks
+    from npgpe.experiments import bench, sweep
 
-    unknown = [t for t in args.tasks.split(",") if t not in tasks.names()]
-    if unknown:
-        parser.exit(2, f"error: unknown task {unknown[0]!r}; known: {', '.join(tasks.names())}\n")
+    try:
+        sweep.parse_names(args.tasks, "--tasks", list(tasks.names()))
+        bench.parse_methods(args.methods)
+    except ValueError as error:
+        parser.exit(2, f"error: {error}\n")
     if not args.no_sb3:
         import importlib.util
 
-        if importlib.util.find_spec("stable_baselines3") is None:
+        if importlib.util.find_spec("stable_baselines3") is None and not args.dry_run:
             parser.exit(2, 'error: PPO and SAC need Stable-Baselines3 (pip install -e ".[baselines]"); or --no-sb3\n')
         if args.num_cpus is None and args.address is None:
             args.num_cpus = max(1, (os.cpu_count() or 2) - 1)
@@ -147,16 +183,19 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as error:
         parser.exit(2, f"error: cannot write --out {args.out}: {error.strerror or error}\n")
     status: dict = {}
-    threads = [threading.Thread(target=run_lane, args=(stages, status, key), daemon=True)
+    running: dict = {}
+    threads = [threading.Thread(target=run_lane, args=(stages, status, key, running), daemon=True)
                for key, stages in (("lane 1", lane1), ("lane 2", lane2)) if stages]
+    signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM: as Ctrl-C
     try:
         for thread in threads:
             thread.start()
         for thread in threads:
             while thread.is_alive():
                 thread.join(timeout=1.0)
-    except KeyboardInterrupt:  # the children got the same SIGINT and stop after their finished cells
-        print(f"leaderboard_all: interrupted; the finished cells are kept, the same command goes on", file=sys.stderr)
+    except KeyboardInterrupt:
+        _stop(running)
+        print("leaderboard_all: interrupted; the finished cells are kept, the same command goes on", file=sys.stderr)
         return 130
     failed = {k: v for k, v in status.items() if v is not None}
     if failed:

@@ -335,7 +335,8 @@ def tune(out: Path, task_names: list[str], algorithms: list[str], steps: int, ru
                       f"greedy {result['greedy_average_reward']:+.5f} over {runs} runs", flush=True)
 
             for rate in axis.values:
-                run(rate)
+                if axis.contains(rate):  # the reduced grid around a rate near a bound: the points within it
+                    run(rate)
             for round_ in range(tuning.ROUNDS + 1):  # npgpe bench --tune's extension, on this one axis
                 rates = list(results)
                 points = [{"scores": results[r]["final_average_reward_per_trial"], "eligible": True} for r in rates]

@@ -138,7 +138,7 @@ def run_bench(task_names: str, methods: str, budgets: str, runs: int, out: str |
         hparams_file: str | os.PathLike | None = None, split_runs: int | None = None, address: str | None = None,
         num_cpus: int | None = None, retries: int = 2, progress: bool = False) -> dict[str, Any]:
     """Run the bench's missing cells into ``out`` (``npgpe.experiments.sweep.run_sweep``); then, with
-    ``split_runs``, each cell whose runs split (:func:`splits`) once more with that many runs (its first
+    ``split_runs`` and every cell done, each cell whose runs split (:func:`splits`) once more with that many runs (its first
     ``runs`` are the same runs, bit for bit; the report reads the larger cell). ValueError on bad input,
     before anything is written. Appends this invocation (cells run, wall time) to ``out/bench.json``."""
 
@@ -157,7 +157,8 @@ def run_bench(task_names: str, methods: str, budgets: str, runs: int, out: str |
         previous = _read_bench(out)
         report = sweep.run_sweep(configs, out, address=address, num_cpus=num_cpus, retries=retries, swept_keys=[],
                                  progress=progress)
-        more = _split_cells(configs, report["rows"], out, split_runs) if split_runs else []
+        # once every first cell is done (a failed one is the same command's to rerun, not this step's)
+        more = _split_cells(configs, report["rows"], out, split_runs) if split_runs and not report["failed"] else []
         if more:  # the first cells again (all reused) beside the larger ones, so that results.csv holds both
             first, report = report, sweep.run_sweep(configs + more, out, address=address, num_cpus=num_cpus,
                                                     retries=retries, swept_keys=[], progress=progress)
@@ -455,7 +456,10 @@ def _read_one(out: str | os.PathLike) -> dict[str, Any]:
         except (OSError, ValueError, KeyError, TypeError, AttributeError, RecursionError) as error:
             raise ValueError(f"--report {out}: cannot read {run_dir}: {type(error).__name__}: {error}") from None
         found[key] = cell if key not in found else _larger(found[key], cell, out, key)
-    return {"cells": found, "failed": failed, "spec": spec}
+    # a failed rerun with more runs (--split-runs) of a cell that is there: reported apart, not as missing
+    split_failed = [f for f in failed if f[:3] in found]
+    return {"cells": found, "failed": [f for f in failed if f[:3] not in found], "split_failed": split_failed,
+            "spec": spec}
 
 
 def _larger(one: dict[str, Any], other: dict[str, Any], out: Path, key: tuple) -> dict[str, Any]:
@@ -482,7 +486,7 @@ def read_bench(out: str | os.PathLike | list) -> dict[str, Any]:
     if not outs:
         raise ValueError("--report needs a bench directory")
     parts = [_read_one(o) for o in outs]
-    cells, failed = {}, []
+    cells, failed, split_failed = {}, [], []
     spec: dict[str, Any] = {"tasks": [], "methods": [], "budgets": [], "runs": [], "hparams": {}, "invocations": []}
     for o, part in zip(outs, parts):
         twice = sorted(set(cells) & set(part["cells"]))
@@ -491,6 +495,7 @@ def read_bench(out: str | os.PathLike | list) -> dict[str, Any]:
                              + ", ".join(f"{t}/{m} at {b}" for t, b, m in twice))
         cells.update(part["cells"])
         failed += part["failed"]
+        split_failed += part["split_failed"]
         theirs = part["spec"]
         for key in ("seed", "greedy_steps"):
             if spec.setdefault(key, theirs.get(key)) != theirs.get(key):
@@ -510,7 +515,7 @@ def read_bench(out: str | os.PathLike | list) -> dict[str, Any]:
     spec["runs"] = counts[0] if len(counts) == 1 else " or ".join(map(str, counts))  # each table's runs column
     if "split_runs" in spec:
         spec["split_runs"] = " or ".join(map(str, sorted(set(spec["split_runs"]), reverse=True)))
-    return {"cells": cells, "failed": failed, "spec": spec}
+    return {"cells": cells, "failed": failed, "split_failed": split_failed, "spec": spec}
 
 
 def normalised(values: np.ndarray, low: float, optimum: float) -> np.ndarray:

@@ -396,8 +396,32 @@ def test_a_cell_whose_runs_split_gets_more_runs_and_the_report_reads_them(local_
     pooled = np.concatenate([first["npg-w"], crawler])
     assert overall["interval"]["npg-w"]["iqm"] == pytest.approx(stats.trim_mean(pooled, 0.25))
     assert analysis["results"][(500, "final")]["per_task"]["lqr"]["runs"]["npg-w"] == 6
+    # the aggregate's stuck runs are counted over the runs it holds: 4 of each task, not lqr's 6
+    six_runs = bench.normalised(result["final_average_reward_per_trial"], *levels)
+    assert analysis["results"][(500, "final")]["per_task"]["lqr"]["stuck"]["npg-w"] == int(np.sum(six_runs < line))
+    assert overall["stuck"]["npg-w"] == int(np.sum(first["npg-w"] < line) + np.sum(crawler < line))
     text = leaderboard.markdown(analysis, {}, tmp_path)
     assert "6 where a method's runs split" in text and "lqr/npg-w at 500" in text
+
+    # a rerun with more runs that failed: the tables hold the first cell, the report says so apart
+    failed_copy = tmp_path / "failed-rerun"
+    import shutil
+
+    shutil.copytree(out, failed_copy)
+    rows_csv = _rows(failed_copy)
+    for row in rows_csv:
+        if row["learner"] == "npg-w" and row["trials"] == "6":
+            row["status"], row["reason"] = "failed", "killed"
+    with open(failed_copy / "results.csv", "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows_csv[0]))
+        writer.writeheader()
+        writer.writerows(rows_csv)
+    data = bench.read_bench(failed_copy)
+    assert len(data["cells"][("lqr", 500, "npg-w")]["final"]) == 4 and data["failed"] == []
+    assert data["split_failed"] == [("lqr", 500, "npg-w", "killed")]
+    text = leaderboard.markdown(leaderboard.analyse(failed_copy, reps=50), {}, tmp_path)
+    assert "Failed cells" not in text and "Reruns with more runs that failed (the tables hold the first cell's " \
+        "runs): lqr/npg-w at 500: killed" in text
 
     # a rerun runs nothing; a larger cell whose first runs differ from the smaller one's is refused
     assert main([*ARGV, "--out", str(out), "--split-runs", "6"]) == 0

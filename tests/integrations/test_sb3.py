@@ -305,6 +305,21 @@ def test_tuning_around_a_rate_chosen_at_another_budget_runs_the_reduced_grid_abo
         assert refused.returncode == 2 and named in refused.stderr and refused.stderr.count("\n") == 1, refused.stderr
     assert not (tmp_path / "t2" / "hparams.json").exists()
 
+    # a rate at the bound: the grid's point beyond it is not run; a method the table leaves out: around SB3's default
+    table.write_text(json.dumps({"tasks": {"lqr": {"ppo": {"hparams": {"learning_rate": 0.03}},
+                                                     "sac": {"hparams": {"learning_rate": 1e-3}}}}}))
+    near = tmp_path / "near"
+    assert subprocess.run([*args, "--tune", str(near), "--around", str(table)], cwd=ROOT, timeout=600).returncode == 0
+    rates = {json.loads((c / "result.json").read_text())["hparams"]["learning_rate"]
+             for c in (near / "cells").glob("lqr-ppo-lr*")}
+    assert {0.00949, 0.03} <= rates and max(rates) == 0.03
+    missing = tmp_path / "missing"
+    table.write_text(json.dumps({"tasks": {"lqr": {"sac": {"hparams": {"learning_rate": 1e-3}}}}}))
+    assert subprocess.run([*args, "--tune", str(missing), "--around", str(table)], cwd=ROOT,
+                          timeout=600).returncode == 0
+    entry = json.loads((missing / "hparams.json").read_text())["tasks"]["lqr"]["ppo"]
+    assert entry["around"]["learning_rate"] == 3e-4 and {9.49e-5, 3e-4, 9.49e-4} <= set(map(float, entry["grid"]))
+
 
 def _sac_bench(out: Path, implementation: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, str(ROOT / "tools" / "sb3_baselines.py"), "--tasks", "lqr", "--algos",

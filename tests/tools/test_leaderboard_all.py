@@ -30,9 +30,33 @@ def test_the_stages_chain_each_budgets_table_into_its_bench(tmp_path):
     for budget in (300, 500):
         assert f"--budget {budget} --seeds 20 --split-runs 50 --hparams {board / f'tune{budget}' / 'hparams.json'}" \
             in stages[f"bench{budget}"]
-    assert stages["report"].endswith(f"--report {board / 'bench300'} {board / 'bench500'} --doc "
-                                     f"{ROOT / 'docs' / 'LEADERBOARD.md'}")
+    assert f"--report {board / 'bench300'} {board / 'bench500'} --doc {ROOT / 'docs' / 'LEADERBOARD.md'}" \
+        in stages["report"] and "PPO and SAC not run" in stages["report"]
     assert not board.exists()
+
+
+def test_ppo_and_sac_are_tuned_at_the_first_budget_then_around_it_and_sac_can_be_reduced(tmp_path):
+    board = tmp_path / "board"
+    done = _run("--out", str(board), "--budgets", "300,500", "--sac-budgets", "300", "--sac-runs", "5", "--dry-run")
+    assert done.returncode == 0, done.stderr
+    stages = dict(line.split(": ", 1) for line in done.stdout.splitlines())
+    assert [k for k in stages if k.startswith(("ppo", "sac"))] == \
+        ["ppo-tune300", "ppo-tune500", "ppo-bench300", "ppo-bench500", "sac-tune300", "sac-bench300"]
+    assert "--reduced" not in stages["ppo-tune300"] and "--around" not in stages["ppo-tune300"]
+    assert f"--around {board / 'ppo-tune300' / 'hparams.json'}" in stages["ppo-tune500"]
+    assert stages["sac-tune300"].endswith("--reduced") and "--runs 5" in stages["sac-bench300"]
+    assert f"--tuned {board / 'ppo-tune500' / 'hparams.json'}" in stages["ppo-bench500"]
+    assert "not run at 500 steps (cost)" in stages["report"] and str(board / "sac-bench300") in stages["report"]
+
+
+def test_a_relative_out_is_the_callers_and_a_failing_stage_is_exit_1(tmp_path):
+    (tmp_path / "board").mkdir()
+    (tmp_path / "board" / "tune300").write_text("not a directory")  # the first stage cannot write there
+    done = subprocess.run([*TOOL, "--out", "board", "--no-sb3", "--tasks", "lqr", "--methods", "npg-w", "--budgets",
+                           "300,500", "--doc", "LB.md"], cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 1, done.stderr
+    assert f"--out {tmp_path / 'board' / 'tune300'}" in done.stderr and "lane 1 stopped at tune300" in done.stderr
+    assert not (tmp_path / "LB.md").exists() and not (ROOT / "board").exists()
 
 
 @pytest.mark.parametrize("args, named", [
@@ -63,8 +87,32 @@ def test_a_tiny_board_runs_end_to_end_and_resumes(tmp_path):
     text = doc.read_text()
     assert "### Budget 300, final score" in text and "### Budget 500, final score" in text
     again = _run(*args)
+    listed = {line.split(":", 1)[0]: line for line in text.splitlines() if line.startswith("Hyper-parameters at ")}
+    for budget, entry in ((300, first), (500, second)):  # each budget's own table
+        assert f"lqr/npg-w: {json.dumps(entry['hparams'], sort_keys=True)}" in listed[f"Hyper-parameters at {budget} steps"]
     tables = text.split("### Budget 300", 1)[1]  # the tables: the same runs; the wall-time line above counts on
     assert again.returncode == 0 and doc.read_text().split("### Budget 300", 1)[1] == tables
     for budget in (300, 500):
         invocations = json.loads((board / f"bench{budget}" / "bench.json").read_text())["invocations"]
         assert invocations[-1]["cells_ran"] == 0
+
+
+@pytest.mark.heavy
+def test_an_interrupt_stops_the_running_stage_and_leaves_no_process_behind(tmp_path):
+    import signal
+    import time
+
+    board = tmp_path / "board"
+    process = subprocess.Popen([*TOOL, "--out", str(board), "--no-sb3", "--tasks", "lqr", "--methods", "npg-w",
+                                "--budgets", "20000,30000", "--num-cpus", "1", "--doc", str(tmp_path / "LB.md")],
+                               cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while not (board / "tune20000" / "cells").exists() and time.time() < deadline:  # the first stage is running
+        time.sleep(0.5)
+    time.sleep(3)
+    process.send_signal(signal.SIGINT)
+    _, err = process.communicate(timeout=200)
+    assert process.returncode == 130, err[-2000:]
+    assert "interrupted; the finished cells are kept" in err
+    left = subprocess.run(["pgrep", "-f", str(board)], capture_output=True, text=True)
+    assert left.stdout.strip() == "", left.stdout  # the stage's process (and its Ray) stopped with it
