@@ -52,7 +52,8 @@ import numpy as np
 import crawler_mjcf
 import npgpe
 import tasks
-from npgpe.cli.common import UsageError
+import npgpe.algorithms
+from npgpe.cli.common import UsageError, setting
 from npgpe.training import default_hparams
 from npgpe.experiments.stats import mean_se
 from npgpe.training import rundir
@@ -131,10 +132,12 @@ def alpha_grid(method: str, variant: str) -> list[float]:
 
 # ----------------------------------------------------------------------------- runs
 
-def train(method: str, variant: str, alpha: float, seed: int, trials: int, steps: int, model_dir: Path) -> dict:
-    """One ``npgpe.train`` run, summarised (no machine paths: the variant is named, not its file)."""
+def train(method: str, variant: str, alpha: float, seed: int, trials: int, steps: int, model_dir: Path,
+          fixed: dict | None = None) -> dict:
+    """One ``npgpe.train`` run, summarised (no machine paths: the variant is named, not its file);
+    ``fixed``: the method's other hyper-parameters set by --set."""
     config = {"task": TASK, "learner": method, "steps": steps, "trials": trials, "seed": seed, "workers": 1,
-              "hparams": {"alpha": alpha}, "task_kwargs": task_options(variant, model_dir)}
+              "hparams": {**(fixed or {}), "alpha": alpha}, "task_kwargs": task_options(variant, model_dir)}
     started = time.perf_counter()
     result = npgpe.train(config)
     period = control_period(variant)
@@ -241,6 +244,8 @@ def parse(argv) -> argparse.Namespace:
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS))
     parser.add_argument("--out", type=Path, default=ROOT / "docs" / "results" / "crawler_variants.json")
     parser.add_argument("--doc", type=Path, default=ROOT / "docs" / "VARIANTS.md")
+    parser.add_argument("--set", action="append", default=[], metavar="METHOD:KEY=VALUE",
+                        help="a hyper-parameter of METHOD for all its runs (e.g. npg-u:fisher_rate=0)")
     parser.add_argument("--write-models", type=Path, metavar="DIR",
                         help="write the variants' MJCF files into DIR, print their task options as JSON, and exit")
     args = parser.parse_args(argv)
@@ -257,12 +262,34 @@ def parse(argv) -> argparse.Namespace:
     for method in args.methods:
         if method not in known:
             raise UsageError(f"unknown method {method!r}; known: {', '.join(known)}")
+    args.fixed = {m: {} for m in args.methods}
+    for item in args.set:
+        method, sep, assignment = item.partition(":")
+        if not sep or method not in args.methods:
+            raise UsageError(f"--set {item!r}: expected METHOD:KEY=VALUE with METHOD among --methods")
+        try:
+            key, value = setting(assignment)
+            npgpe.algorithms.learner_class(method).Hparams(**{**default_hparams(method, TASK), key: value})
+        except (argparse.ArgumentTypeError, TypeError, ValueError) as error:
+            raise UsageError(f"--set {item!r}: {error}") from None
+        args.fixed[method][key] = value
     return args
 
 
+def planned_hparams(method: str, alpha: float, fixed: dict) -> dict:
+    """The hyper-parameters a run of ``method`` at ``alpha`` trains with: the crawler's defaults, --set, α."""
+    return {**default_hparams(method, TASK), **fixed, "alpha": alpha}
+
+
 def _same_run(a: dict, b: dict) -> bool:
+    """Whether stored row ``a`` is the run ``b`` asks for: the same variant, method, α, seed, trials and steps,
+    and the same hyper-parameters (an option added since the row was stored, absent there, at the learner's
+    own default: what the row ran with), so a row of other defaults is run again, not reused."""
     keys = ("variant", "method", "alpha", "seed", "trials", "steps")
-    return all(a[k] == b[k] for k in keys)
+    if not all(a[k] == b[k] for k in keys):
+        return False
+    base = npgpe.algorithms.learner_class(b["method"]).Hparams().to_dict()
+    return {**base, **a.get("hparams", {})} == {**base, **b["hparams"]}
 
 
 def main(argv=None) -> int:
@@ -290,24 +317,26 @@ def main(argv=None) -> int:
         "description": "issue 8, the mechanism, Model: NPG(u) vs NPG(w) per crawler variant, alpha re-tuned per "
                        "variant on a reduced grid with an equal budget per method, reported on a held-out seed",
         "command": "python tools/crawler_variants.py " + " ".join(
-            f"--{k.replace('_', '-')} {' '.join(v) if isinstance(v, list) else v}"
-            for k, v in vars(args).items() if k not in ("out", "doc", "write_models")),
+            (" ".join(f"--set {x}" for x in v) if k == "set" else
+             f"--{k.replace('_', '-')} {' '.join(v) if isinstance(v, list) else v}")
+            for k, v in vars(args).items() if k not in ("out", "doc", "write_models", "fixed") and v != []),
         "budget": budget, "methods": args.methods, "variants": args.variants,
         "variant_descriptions": {v: VARIANTS[v]["description"] for v in args.variants},
         "control_periods": {v: control_period(v) for v in args.variants},
         "alpha_grids": {v: {m: alpha_grid(m, v) for m in args.methods} for v in args.variants},
-        "fixed_hparams": {m: {k: x for k, x in default_hparams(m, TASK).items() if k != "alpha"} for m in args.methods},
+        "fixed_hparams": {m: {k: x for k, x in planned_hparams(m, 0.0, args.fixed[m]).items() if k != "alpha"}
+                          for m in args.methods},
         "greedy_steps": tasks.get(TASK).greedy_steps,
         "tuning": [], "choice": {}, "evaluation": {},
         "machine": platform.processor() or platform.machine(),
     }
     def run(method, variant, alpha, seed, trials, model_dir):
         wanted = {"variant": variant, "method": method, "alpha": alpha, "seed": seed, "trials": trials,
-                  "steps": args.steps}
+                  "steps": args.steps, "hparams": planned_hparams(method, alpha, args.fixed[method])}
         for row in previous:
             if _same_run(row, wanted):
                 return row
-        row = train(method, variant, alpha, seed, trials, args.steps, model_dir)
+        row = train(method, variant, alpha, seed, trials, args.steps, model_dir, args.fixed[method])
         print(f"{variant:12s} {method:6s} α={alpha:<8g} seed={seed} final={_pm(row['final_average_reward'])} m/step "
               f"greedy={_pm(row['greedy_speed_m_per_s'], 3)} m/s{' STOPPED' if row['stopped'] else ''} "
               f"({row['wall_seconds']:.0f}s)", flush=True)

@@ -121,3 +121,27 @@ def test_a_reporting_seed_equal_to_the_tuning_seed_is_refused(tmp_path):
     assert not out.exists()
     done = _tool("--variants", "icy", "--out", str(out))
     assert done.returncode == 2 and "unknown variant 'icy'" in done.stderr
+
+
+def test_a_stored_run_is_reused_only_under_the_hyper_parameters_it_ran_with():
+    """docs/results/crawler_variants.json ran NPG(u) with the paper's eq. (3) and no trust region (the crawler
+    defaults then, their keys absent from its rows): with those two set every row is found again; under
+    today's crawler defaults (κ = 0.01, δ = 10) every NPG(u) row is a different run, every NPG(w) row the same."""
+    sys.path.insert(0, str(ROOT / "tools"))
+    import crawler_variants as cv
+
+    stored = json.loads((ROOT / "docs" / "results" / "crawler_variants.json").read_text())
+    rows = stored["tuning"] + [r for v in stored["evaluation"].values() for r in v.values()]
+
+    def found(args, row):
+        asked = {k: row[k] for k in ("variant", "method", "alpha", "seed", "trials", "steps")}
+        return cv._same_run(row, {**asked, "hparams": cv.planned_hparams(row["method"], row["alpha"],
+                                                                          args.fixed[row["method"]])})
+
+    then = cv.parse(["--set", "npg-u:fisher_rate=0", "--set", "npg-u:trust_kl=0"])
+    assert all(found(then, r) for r in rows)
+    today = cv.parse([])
+    assert [found(today, r) for r in rows] == [r["method"] == "npg-w" for r in rows]
+    for bad in ("npg-x:alpha=1", "npg-u:fisher_rate=-1", "fisher_rate=0"):
+        with pytest.raises(cv.UsageError, match="--set"):
+            cv.parse(["--set", bad])
