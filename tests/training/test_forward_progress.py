@@ -206,7 +206,8 @@ def _fell(reward: np.ndarray) -> bool:
 @pytest.mark.heavy
 def test_the_readme_runs_fallen_trial_keeps_its_gait_with_the_forgetting_fisher():
     """Seed 0, trial 3 of the README's run: with the paper's eq. (3) (κ = 0) it crawls at ≈ 0.04 m/step
-    and falls to a standstill at 19 500 steps; with the crawler default κ = 0.01 it keeps crawling."""
+    and falls to a standstill at 19 500 steps; with the crawler defaults, κ = 0.01 (and the trust region δ = 10,
+    which never binds in this run), it keeps crawling."""
     paper = _window_rewards_of_one_trial(3, {"fisher_rate": 0.0, "trust_kl": 0.0}, 21000)
     assert _fell(paper), paper
     default = _window_rewards_of_one_trial(3, {}, 21000)
