@@ -71,7 +71,7 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, args, named):
 
 
 @pytest.mark.heavy
-def test_a_tiny_board_runs_end_to_end_and_resumes(tmp_path):
+def test_a_tiny_board_runs_end_to_end(tmp_path):
     board, doc = tmp_path / "board", tmp_path / "LEADERBOARD.md"
     args = ["--out", str(board), "--no-sb3", "--tasks", "lqr", "--methods", "npg-w", "--budgets", "300,500",
             "--runs", "2", "--split-runs", "3", "--num-cpus", "1", "--doc", str(doc)]
@@ -90,11 +90,7 @@ def test_a_tiny_board_runs_end_to_end_and_resumes(tmp_path):
     listed = {line.split(":", 1)[0]: line for line in text.splitlines() if line.startswith("Hyper-parameters at ")}
     for budget, entry in ((300, first), (500, second)):  # each budget's own table
         assert f"lqr/npg-w: {json.dumps(entry['hparams'], sort_keys=True)}" in listed[f"Hyper-parameters at {budget} steps"]
-    tables = text.split("### Budget 300", 1)[1]  # the tables: the same runs; the wall-time line above counts on
-    assert again.returncode == 0 and doc.read_text().split("### Budget 300", 1)[1] == tables
-    for budget in (300, 500):
-        invocations = json.loads((board / f"bench{budget}" / "bench.json").read_text())["invocations"]
-        assert invocations[-1]["cells_ran"] == 0
+    # resuming is each stage's own (tests/experiments/test_bench.py: a second invocation reruns nothing)
 
 
 @pytest.mark.heavy
