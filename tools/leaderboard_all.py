@@ -186,7 +186,10 @@ def main(argv: list[str] | None = None) -> int:
     running: dict = {}
     threads = [threading.Thread(target=run_lane, args=(stages, status, key, running), daemon=True)
                for key, stages in (("lane 1", lane1), ("lane 2", lane2)) if stages]
-    signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM: as Ctrl-C
+    # SIGINT and SIGTERM as Ctrl-C, even where SIGINT came ignored (a background job of a script): the stages
+    # then start with SIGINT at its default, so that _stop's SIGINT reaches them
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
     try:
         for thread in threads:
             thread.start()

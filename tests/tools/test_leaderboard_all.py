@@ -99,15 +99,19 @@ def test_an_interrupt_stops_the_running_stage_and_leaves_no_process_behind(tmp_p
     import time
 
     board = tmp_path / "board"
+    # started as a background job of a script is: SIGINT ignored, which its stages would inherit
     process = subprocess.Popen([*TOOL, "--out", str(board), "--no-sb3", "--tasks", "lqr", "--methods", "npg-w",
                                 "--budgets", "20000,30000", "--num-cpus", "1", "--doc", str(tmp_path / "LB.md")],
-                               cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                               cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
     deadline = time.time() + 120
     while not (board / "tune20000" / "cells").exists() and time.time() < deadline:  # the first stage is running
         time.sleep(0.5)
     time.sleep(3)
-    process.send_signal(signal.SIGINT)
+    process.send_signal(signal.SIGTERM)
+    started = time.time()
     _, err = process.communicate(timeout=200)
+    assert time.time() - started < 100, "the stage was killed at _stop's timeout, not stopped by its signal"
     assert process.returncode == 130, err[-2000:]
     assert "interrupted; the finished cells are kept" in err
     left = subprocess.run(["pgrep", "-f", str(board)], capture_output=True, text=True)
