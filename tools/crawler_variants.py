@@ -53,6 +53,7 @@ import crawler_mjcf
 import npgpe
 import tasks
 import npgpe.algorithms
+from npgpe.algorithms.registry import ran_with
 from npgpe.cli.common import UsageError, setting
 from npgpe.training import default_hparams
 from npgpe.experiments.stats import mean_se
@@ -288,8 +289,7 @@ def _same_run(a: dict, b: dict) -> bool:
     keys = ("variant", "method", "alpha", "seed", "trials", "steps")
     if not all(a[k] == b[k] for k in keys):
         return False
-    base = npgpe.algorithms.learner_class(b["method"]).Hparams().to_dict()
-    return {**base, **a.get("hparams", {})} == {**base, **b["hparams"]}
+    return ran_with(b["method"], a.get("hparams", {})) == ran_with(b["method"], b["hparams"])
 
 
 def main(argv=None) -> int:

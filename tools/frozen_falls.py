@@ -36,7 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
-from npgpe.algorithms import DivergedError, learner_class
+from npgpe.algorithms import DivergedError
+from npgpe.algorithms.registry import ran_with
 from npgpe.algorithms.control_based import ControlExploration
 from npgpe.training import Callback, Chunk, InvalidPhysicsError, Plan, RunConfig, train_steps
 from npgpe.training.config import STREAMS
@@ -91,10 +92,8 @@ def copies(plan: Plan, trial: int, n: int) -> Chunk:
 def measured_fall(directory: Path, trial: int) -> tuple[RunConfig, int, np.ndarray]:
     """The run, the end step F of ``trial``'s fall window and its measured window rewards."""
     stored = json.loads((directory / "config.json").read_text())
-    # the hyper-parameters it ran with: its resolved set, and an option added since (a neutral one, absent
-    # there) at the learner's own default, not at a task default that came later (the crawler's trust_kl)
-    ran_with = {**learner_class(stored["run"]["learner"]).Hparams().to_dict(), **stored["hparams"]}
-    config = RunConfig(**{**stored["run"], "hparams": ran_with})
+    # the hyper-parameters it ran with, not a task default that came later (the crawler's trust_kl)
+    config = RunConfig(**{**stored["run"], "hparams": ran_with(stored["run"]["learner"], stored["hparams"])})
     summary = json.loads((directory / "summary.json").read_text())
     fall = next((f for f in summary["falls"] if f["trial"] == trial), None)
     if fall is None:

@@ -90,6 +90,13 @@ def identity_hparams(name: str, hparams: Mapping[str, Any]) -> dict[str, Any]:
             if not (k in neutral and at_default(k) and (neutral[k] is True or at_default(neutral[k])))}
 
 
+def ran_with(name: str, stored: Mapping[str, Any]) -> dict[str, Any]:
+    """The hyper-parameters a stored run of learner ``name`` ran with: ``stored`` (its resolved set), and an
+    option added since, absent there, at the learner's own default, which is what it ran with (not at a
+    task default that came later)."""
+    return {**learner_class(name).Hparams().to_dict(), **stored}
+
+
 def default_hparams(name: str, task_defaults: Mapping[str, Mapping[str, Any]] | None = None) -> dict[str, Any]:
     """The hyper-parameters of learner ``name``: its class defaults, its registration's, then
     ``task_defaults[name]`` (a task's per-learner defaults, ``TaskSpec.learner_defaults``; None: none)."""

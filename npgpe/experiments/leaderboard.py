@@ -112,16 +112,17 @@ def analyse(out: str | os.PathLike, reps: int = 2000) -> dict[str, Any]:
                 low, optimum = levels[task]
                 scores = {m: bench.normalised(found[(task, budget, m)][score], low, optimum)[:, None]
                           for m in methods if (task, budget, m) in found}
+                # per run: diverged (no finite score), stuck (below the line; a diverged run counts, at −1)
+                marks = {m: (~np.isfinite(found[(task, budget, m)][score]), scores[m][:, 0] < bench.STUCK)
+                         for m in scores}
                 per_task[task] = {"interval": _interval(scores, reps, BOOTSTRAP_SEED),
                                   "improvement": _improvement(scores, reps, BOOTSTRAP_SEED),
-                                  "diverged": {m: int(np.sum(~np.isfinite(found[(task, budget, m)][score])))
-                                               for m in scores},
-                                  "stuck": {m: int(np.sum(scores[m] < bench.STUCK)) for m in scores},
+                                  "diverged": {m: int(d.sum()) for m, (d, _) in marks.items()},
+                                  "stuck": {m: int(x.sum()) for m, (_, x) in marks.items()},
                                   "runs": {m: len(scores[m]) for m in scores}}
                 for m, column in scores.items():
                     matrices.setdefault(m, []).append(column)
-                    flags.setdefault(m, []).append((~np.isfinite(found[(task, budget, m)][score]),
-                                                    column[:, 0] < bench.STUCK))
+                    flags.setdefault(m, []).append(marks[m])
             # the aggregate's (runs, tasks) matrix: a task where the method ran more runs (its runs split,
             # --split-runs) gives its first ones, the runs of the other tasks' cells
             shortest = {m: min(len(column) for column in c) for m, c in matrices.items()}
@@ -345,6 +346,14 @@ def markdown(analysis: dict[str, Any], written: dict[str, Path], doc_dir: Path, 
                          for m in analysis["methods"]]
                 lines.append(f"| {task}, {budget} | " + " | ".join(cells) + " |")
         lines += [""] + [f"![{k}]({os.path.relpath(written[k], doc_dir)})" for k in compute] + [""]
+    lines += _hparams_lines(analysis)
+    return "\n".join(lines)
+
+
+def _hparams_lines(analysis: dict[str, Any]) -> list[str]:
+    """The hyper-parameters the bench's cells ran with: one line per budget's table (a budget may be tuned
+    at its own horizon)."""
+    spec, lines = analysis["spec"], []
     tables = spec.get("hparams_by_budget") or {"": spec.get("hparams", {})}
     for budget, table in sorted(tables.items(), key=lambda item: item[0] if isinstance(item[0], int) else -1):
         given = [f"{t}/{m}: {json.dumps(v, sort_keys=True)}" for t, ms in table.items()
@@ -352,7 +361,7 @@ def markdown(analysis: dict[str, Any], written: dict[str, Path], doc_dir: Path, 
         lines += [f"Hyper-parameters{f' at {budget} steps' if budget != '' else ''}: "
                   + (f"from the table, {'; '.join(given)}; every other method" if given else "every method")
                   + " with its registered defaults (the bench's --hparams table says where each was tuned).", ""]
-    return "\n".join(lines)
+    return lines
 
 
 def replace_section(doc: Path, section: str) -> None:
