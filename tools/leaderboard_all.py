@@ -13,7 +13,8 @@ itself (a finished cell is read back, never rerun), so this command, started aga
   its own table (``--runs`` runs, ``--split-runs`` where a cell's runs split);
 - lane 2, tools/sb3_baselines.py, one process (PPO and SAC, one torch thread each): PPO's nine-rate tuning
   at 20 000 steps, SAC's reduced three-rate tuning there, each tuned again around its choice at 100 000
-  steps, and their held-out cells (``--sb3-runs`` / ``--sac-runs``);
+  steps, and their held-out cells (``--sb3-runs`` / ``--sac-runs``, and ``--split-runs`` where a cell's runs
+  split, as in lane 1);
 - then ``npgpe bench --report`` over every bench directory, into ``--doc``.
 
 ``--dry-run`` prints the commands and runs nothing. Bad input is one line and exit 2; an interrupt stops
@@ -23,6 +24,7 @@ the lane's command (the finished cells are kept) and exits 130.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import shlex
 import signal
@@ -64,11 +66,17 @@ def lanes(args) -> tuple[list[tuple[str, list[str]]], list[tuple[str, list[str]]
                                                   str(TUNING_RUNS), "--tune", str(out / f"{algo}-tune{b}"), *grid]))
             for b in its_budgets:
                 lane2.append((f"{algo}-bench{b}", [*sb3, "--algos", algo, "--steps", str(b), "--runs", str(runs),
-                                                   "--bench", str(out / f"{algo}-bench{b}"), "--tuned",
+                                                   "--split-runs", str(split_runs(args, runs)), "--bench", str(out / f"{algo}-bench{b}"), "--tuned",
                                                    str(out / f"{algo}-tune{b}" / "hparams.json")]))
                 benches.append(out / f"{algo}-bench{b}")
     report = [*npgpe, "--report", *map(str, benches), "--doc", str(args.doc), *label(args)]
     return lane1, lane2, report
+
+
+def split_runs(args, runs: int) -> int:
+    """The runs of a cell whose ``runs`` runs split: ``--split-runs`` in proportion, as ``--runs`` grows to it
+    (20 → 50: SAC's reduced 5 → 13)."""
+    return max(runs + 1, math.ceil(runs * args.split_runs / args.runs))
 
 
 def label(args) -> list[str]:
@@ -78,12 +86,12 @@ def label(args) -> list[str]:
         notes.append("PPO and SAC not run")
     else:
         if args.sb3_runs != args.runs:
-            notes.append(f"PPO: {args.sb3_runs} held-out runs")
+            notes.append(f"PPO: {args.sb3_runs} held-out runs ({split_runs(args, args.sb3_runs)} where they split)")
         missing = [str(b) for b in args.budgets if b not in args.sac_budgets]
         notes.append("SAC: its learning rate tuned on 3 points (--reduced) at " f"{args.sac_budgets[0]} steps"
-                     + (f", {args.sac_runs} held-out runs" if args.sac_runs != args.runs else "")
+                     + (f", {args.sac_runs} held-out runs ({split_runs(args, args.sac_runs)} where they split)"
+                        if args.sac_runs != args.runs else "")
                      + (f", not run at {', '.join(missing)} steps (cost)" if missing else ""))
-        notes.append("PPO and SAC: their fixed runs, no --split-runs")
     return ["--label", "Reduced protocol rows: " + "; ".join(notes)]
 
 

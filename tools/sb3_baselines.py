@@ -5,7 +5,7 @@
                                   [--hparams KEY=VALUE ...] [--torch-threads 1] [--json PATH] [--record PATH]
     python tools/sb3_baselines.py --tune DIR [--runs 4] [--reduced] ...      # the learning-rate tuning
     python tools/sb3_baselines.py --tune DIR --around TUNED/hparams.json --steps 100000 ...  # at another budget
-    python tools/sb3_baselines.py --bench DIR [--runs 20] [--tuned DIR/hparams.json] ...
+    python tools/sb3_baselines.py --bench DIR [--runs 20] [--split-runs 50] [--tuned DIR/hparams.json] ...
     python tools/sb3_baselines.py --bench DIR --implementation sbx ...   # SBX's port (pip install -e ".[sbx]")
     python tools/sb3_baselines.py --score MODEL.zip --tasks crawler --algos ppo [--seeds 0] [--greedy-steps N]
 
@@ -24,7 +24,8 @@ from the k-th child of ``SeedSequence(npgpe.bench.HELD_OUT_SEED)``, as trial k o
 episode is the whole budget (``max_episode_steps`` = ``--steps``: the robot is never reset, as for every
 method); *final* is the mean training reward over the last 10 % of the budget's agent steps and *greedy*
 the deterministic policy over ``npgpe.bench.GREEDY_STEPS`` steps from the initial state with trial k's
-evaluation stream; the learning curve is the training reward per window of steps / 100.
+evaluation stream; the learning curve is the training reward per window of steps / 100. With
+``--split-runs N``, a cell whose runs split (as ``npgpe bench --split-runs`` decides) gets N runs.
 
 ``--tune DIR [--runs 4]`` tunes the learning rate by the rule every other method's tuning follows
 (``npgpe bench --tune``: nine grid points x 4 runs x the budget on ``npgpe.bench.TUNING_SEED``, then the
@@ -262,8 +263,38 @@ def run_cell(out: Path, task: str, algorithm: str, steps: int, runs: int, hparam
     return result
 
 
-def write_bench_spec(out: Path, runs: int, hparams: dict[str, dict[str, dict]], invocations: list) -> None:
-    """``out``/bench.json, the spec ``npgpe bench --report`` reads; ``hparams[task][algorithm]`` as run."""
+def split_cell(out: Path, task: str, algorithm: str, steps: int, result: dict, split_runs: int, hparams: dict,
+               torch_threads: int, implementation: str = "sb3") -> dict | None:
+    """``npgpe bench --split-runs`` for PPO and SAC: when the runs of the held-out cell ``result`` split
+    (``npgpe.experiments.bench.splits`` on the scores normalised as the report normalises them), the cell with
+    ``split_runs`` runs (its name ends ``-runsN``; the report reads the larger of the two once their first
+    runs agree), else None. Run k depends on k alone, not on the cell's size (its seed is the k-th child of
+    the held-out seed), so the first runs are the stored cell's, read back, and only the others train."""
+    final = np.asarray(result["final_average_reward_per_trial"], dtype=float)
+    if not bench.splits(bench.normalised(final, *bench.reference_levels(task))):
+        return None
+    name = f"{cell_name(task, algorithm, steps, implementation=implementation)}-runs{split_runs}"
+    larger = stored_cell(out, name, split_runs, hparams, implementation)
+    if larger is not None:
+        return larger
+    n = len(final)
+    with np.load(out / "cells" / cell_name(task, algorithm, steps, implementation=implementation) / "curves.npz",
+                 allow_pickle=False) as saved:
+        curves, windows = saved["window_reward"], saved["steps"]
+    first = [{"final": result["final_average_reward_per_trial"][k], "greedy": result["greedy_average_reward_per_trial"][k],
+              "curve": curves[k], "steps": windows, "sb3_seed": result["sb3_seeds"][k],
+              "agent_steps_taken": result["agent_steps_taken"][k], "train_seconds": result["wall_seconds"] / n}
+             for k in range(n)]
+    more = [bench_run(task, algorithm, k, split_runs, steps, hparams, torch_threads, implementation=implementation)
+            for k in range(n, split_runs)]
+    return write_bench_cell(out, name, task, algorithm, steps, first + more, hparams, bench.HELD_OUT_SEED,
+                            implementation)
+
+
+def write_bench_spec(out: Path, runs: int, hparams: dict[str, dict[str, dict]], invocations: list,
+                     split_runs: int | None = None, split: list[str] = ()) -> None:
+    """``out``/bench.json, the spec ``npgpe bench --report`` reads; ``hparams[task][algorithm]`` as run, and
+    with ``split_runs`` the cells (``TASK/METHOD at BUDGET``) that ran that many because their runs split."""
     import csv
 
     with open(out / "results.csv", newline="") as handle:
@@ -275,6 +306,9 @@ def write_bench_spec(out: Path, runs: int, hparams: dict[str, dict[str, dict]], 
             "hparams": {t: {a: h for a, h in algos.items() if h}
                         for t, algos in _merged(out / bench.BENCH_FILE, "hparams", hparams).items() if any(algos.values())},
             "invocations": invocations}
+    if split_runs:
+        before = json.loads((out / bench.BENCH_FILE).read_text()) if (out / bench.BENCH_FILE).exists() else {}
+        spec.update(split_runs=split_runs, split=list(dict.fromkeys([*before.get("split", []), *split])))
     write_json(out / bench.BENCH_FILE, spec)
 
 
@@ -445,6 +479,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--around", type=Path, metavar="FILE",
                         help="with --tune: the three rates half a decade apart around each task's and algorithm's "
                              "rate in FILE (a --tune's hparams.json at another budget; labelled reduced)")
+    parser.add_argument("--split-runs", type=int, default=None, metavar="N",
+                        help="with --bench: N runs for a cell whose runs split, as npgpe bench --split-runs")
     parser.add_argument("--tuned", type=Path, metavar="FILE",
                         help="with --bench: per-task hyper-parameters from a --tune's hparams.json")
     parser.add_argument("--score", type=Path, metavar="MODEL",
@@ -512,6 +548,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.tuned is not None and args.bench is None:
         print("error: --tuned goes with --bench", file=sys.stderr)
         return 2
+    if args.split_runs is not None and (args.bench is None or args.split_runs <= (args.runs or 20)):
+        print(f"error: --split-runs goes with --bench and must be above its --runs ({args.runs or 20}), got "
+              f"{args.split_runs}", file=sys.stderr)
+        return 2
     if args.score is not None:
         if len(args.tasks) != 1 or len(args.algos) != 1 or args.bench is not None or args.tune is not None \
                 or args.json is None:
@@ -556,6 +596,7 @@ def bench_cells(args, runs: int, tuned, hparams) -> None:
     spec_file = args.bench / bench.BENCH_FILE
     before = json.loads(spec_file.read_text()).get("invocations", []) if spec_file.exists() else []
     used: dict[str, dict[str, dict]] = {}
+    split: list[str] = []
     for task in args.tasks:
         for algorithm in args.algos:
             method = method_name(algorithm, args.implementation)  # a --tuned table's entries are by method
@@ -563,10 +604,17 @@ def bench_cells(args, runs: int, tuned, hparams) -> None:
             used.setdefault(task, {})[method] = point
             result = run_cell(args.bench, task, algorithm, args.steps, runs, point, args.torch_threads,
                               implementation=args.implementation)
+            if args.split_runs:
+                larger = split_cell(args.bench, task, algorithm, args.steps, result, args.split_runs, point,
+                                    args.torch_threads, args.implementation)
+                if larger is not None:
+                    result = larger
+                    split.append(f"{task}/{method} at {args.steps}")
             print(f"{task:>8} {method}: final {result['final_average_reward']:+.5f}, greedy "
-                  f"{result['greedy_average_reward']:+.5f} per step over {runs} runs, {args.steps} steps")
+                  f"{result['greedy_average_reward']:+.5f} per step over {result['trials']} runs, {args.steps} steps")
             write_bench_spec(args.bench, runs, used,
-                             [*before, {"wall_seconds": time.perf_counter() - started, "tool": "sb3_baselines.py"}])
+                             [*before, {"wall_seconds": time.perf_counter() - started, "tool": "sb3_baselines.py"}],
+                             args.split_runs, split)
 
 
 def train_cells(args, hparams) -> int:

@@ -211,6 +211,44 @@ def test_sb3_bench_runs_follow_the_protocol_and_join_the_report(tmp_path):
     assert main(["bench", "--report", str(out), str(again), "--doc", str(doc), "--reps", "50"]) == 2  # twice
 
 
+def test_a_cell_whose_runs_split_gets_more_runs_and_its_first_runs_are_kept(tmp_path, monkeypatch):
+    """--split-runs for PPO and SAC: a cell whose runs split is extended to N runs; the extension reads the
+    stored runs back and trains the others, and equals a cell trained with N runs from the start, bit for
+    bit (run k depends on k alone); the report reads the larger cell and names it."""
+    sys.path.insert(0, str(ROOT / "tools"))
+    import sb3_baselines
+    from npgpe.cli import main
+    from npgpe.experiments import bench
+
+    fresh, out = tmp_path / "fresh", tmp_path / "sb3"
+    assert _bench_tool(fresh, "--runs", "3").returncode == 0  # after the fixture's --runs 2: three runs
+    assert _bench_tool(out).returncode == 0
+    name = f"lqr-ppo-seed{bench.HELD_OUT_SEED}-300"
+    result = json.loads((out / "cells" / name / "result.json").read_text())
+    hparams = result["hparams"]
+    levels = bench.reference_levels("lqr")
+    really = bench.splits(bench.normalised(result["final_average_reward_per_trial"], *levels))
+    done = sb3_baselines.split_cell(out, "lqr", "ppo", 300, result, 3, hparams, 1)
+    assert (done is not None) == really  # the rule itself is tested in tests/experiments/test_bench.py
+    monkeypatch.setattr(bench, "splits", lambda final: True)  # as if they split
+    larger = sb3_baselines.split_cell(out, "lqr", "ppo", 300, result, 3, hparams, 1)
+    theirs = json.loads((fresh / "cells" / name / "result.json").read_text())
+    for key in ("final_average_reward_per_trial", "greedy_average_reward_per_trial", "sb3_seeds", "agent_steps_taken"):
+        assert larger[key] == theirs[key], key
+    with np.load(out / "cells" / f"{name}-runs3" / "curves.npz") as a, np.load(fresh / "cells" / name / "curves.npz") as b:
+        assert np.array_equal(a["window_reward"], b["window_reward"]) and np.array_equal(a["steps"], b["steps"])
+    stamp = (out / "cells" / f"{name}-runs3" / "result.json").stat().st_mtime_ns
+    assert sb3_baselines.split_cell(out, "lqr", "ppo", 300, result, 3, hparams, 1)["trials"] == 3
+    assert (out / "cells" / f"{name}-runs3" / "result.json").stat().st_mtime_ns == stamp  # read back, not rerun
+    sb3_baselines.write_bench_spec(out, 2, {"lqr": {"ppo": hparams}}, [], 3, ["lqr/ppo at 300"])
+    doc = tmp_path / "LEADERBOARD.md"
+    assert main(["bench", "--report", str(out), "--doc", str(doc), "--reps", "50"]) == 0
+    text = doc.read_text()
+    assert "3 where a method's runs split" in text and "lqr/ppo at 300" in text
+    bad = _bench_tool(out, "--split-runs", "2")
+    assert bad.returncode == 2 and "--split-runs" in bad.stderr and bad.stderr.count("\n") == 1, bad.stderr
+
+
 def test_sb3_learning_rate_tuning_chooses_the_best_cell_and_the_bench_uses_it(tmp_path):
     """--tune: nine learning rates around SB3's 3e-4, each a cell of the tuning seed, then the leaderboard's
     extension rounds toward an edge; the table names the rate whose runs have the best lower quartile of

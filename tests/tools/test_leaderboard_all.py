@@ -44,7 +44,9 @@ def test_ppo_and_sac_are_tuned_at_the_first_budget_then_around_it_and_sac_can_be
         ["ppo-tune300", "ppo-tune500", "ppo-bench300", "ppo-bench500", "sac-tune300", "sac-bench300"]
     assert "--reduced" not in stages["ppo-tune300"] and "--around" not in stages["ppo-tune300"]
     assert f"--around {board / 'ppo-tune300' / 'hparams.json'}" in stages["ppo-tune500"]
-    assert stages["sac-tune300"].endswith("--reduced") and "--runs 5" in stages["sac-bench300"]
+    assert stages["sac-tune300"].endswith("--reduced") and "--runs 5 --split-runs 13" in stages["sac-bench300"]
+    assert "--runs 20 --split-runs 50" in stages["ppo-bench300"]  # the split rule as lane 1's, in proportion
+    assert "5 held-out runs (13 where they split)" in stages["report"] and "no --split-runs" not in stages["report"]
     assert f"--tuned {board / 'ppo-tune500' / 'hparams.json'}" in stages["ppo-bench500"]
     assert "not run at 500 steps (cost)" in stages["report"] and str(board / "sac-bench300") in stages["report"]
 
