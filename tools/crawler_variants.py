@@ -270,6 +270,8 @@ def parse(argv) -> argparse.Namespace:
             raise UsageError(f"--set {item!r}: expected METHOD:KEY=VALUE with METHOD among --methods")
         try:
             key, value = setting(assignment)
+            if key == "alpha":  # each run's α is a point of the study's grid (alpha_grid)
+                raise ValueError("the step α is the study's grid, not a --set")
             npgpe.algorithms.learner_class(method).Hparams(**{**default_hparams(method, TASK), key: value})
         except (argparse.ArgumentTypeError, TypeError, ValueError) as error:
             raise UsageError(f"--set {item!r}: {error}") from None

@@ -95,13 +95,22 @@ def label(args) -> list[str]:
     return ["--label", "Reduced protocol rows: " + "; ".join(notes)]
 
 
+#: Held while a stage starts and while _stop reads the running stages, so that no stage starts unseen by a stop.
+STARTING = threading.Lock()
+STOPPING = threading.Event()
+
+
 def run_lane(stages: list[tuple[str, list[str]]], status: dict, key: str, running: dict) -> None:
     """Run ``stages`` in order; ``status[key]`` ends as None (all done) or the first failing stage's
     (name, return code); ``running[key]`` is the stage's process while it runs."""
     for name, argv in stages:
-        print(f"leaderboard_all: {key}: {name}: {shlex.join(argv)}", file=sys.stderr, flush=True)
-        # a session of its own: an interrupt reaches it once, forwarded by _stop, not twice from the terminal
-        running[key] = process = subprocess.Popen(argv, cwd=ROOT, start_new_session=True)
+        with STARTING:
+            if STOPPING.is_set():
+                status[key] = (name, 130)
+                return
+            print(f"leaderboard_all: {key}: {name}: {shlex.join(argv)}", file=sys.stderr, flush=True)
+            # a session of its own: an interrupt reaches it once, forwarded by _stop, not twice from the terminal
+            running[key] = process = subprocess.Popen(argv, cwd=ROOT, start_new_session=True)
         code = process.wait()
         if code != 0:
             status[key] = (name, code)
@@ -112,8 +121,11 @@ def run_lane(stages: list[tuple[str, list[str]]], status: dict, key: str, runnin
 
 
 def _stop(running: dict) -> None:
-    """Stop the lanes' running commands as Ctrl-C would (each keeps its finished cells), then wait."""
-    live = [p for p in running.values() if p.poll() is None]
+    """Stop the lanes' running commands as Ctrl-C would (each keeps its finished cells), then wait; no
+    stage starts after it."""
+    with STARTING:
+        STOPPING.set()
+        live = [p for p in running.values() if p.poll() is None]
     for process in live:
         process.send_signal(signal.SIGINT)
     for process in live:

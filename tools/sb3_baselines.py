@@ -205,9 +205,8 @@ def cell_name(task: str, algorithm: str, steps: int, seed_root: int = bench.HELD
 
 def write_bench_cell(out: Path, name: str, task: str, algorithm: str, steps: int, runs: list[dict], hparams: dict,
                      seed_root: int, implementation: str = "sb3") -> dict:
-    """``out``/cells/NAME/ (result.json, curves.npz) and its results.csv row."""
-    import csv
-
+    """``out``/cells/NAME/ (curves.npz, then result.json, each written whole: a cell with its result.json
+    has its curves) and its results.csv row."""
     cell = out / "cells" / name
     cell.mkdir(parents=True, exist_ok=True)
     final = [r["final"] for r in runs]
@@ -220,23 +219,40 @@ def write_bench_cell(out: Path, name: str, task: str, algorithm: str, steps: int
               "invalid_physics": None, "sb3_seeds": [r["sb3_seed"] for r in runs],
               "agent_steps_taken": [r["agent_steps_taken"] for r in runs],
               "wall_seconds": float(sum(r["train_seconds"] for r in runs)), "implementation": implementation}
-    write_json(cell / RESULT, result)  # the run directory's files, written whole or not at all
     write_curves(cell, {"window_reward": np.array([r["curve"] for r in runs]), "steps": runs[0]["steps"]})
-    rows_file = out / "results.csv"
-    fields = ["task", "learner", "steps", "trials", "status", "reason", "final_average_reward",
+    write_json(cell / RESULT, result)  # last: stored_cell reads a cell as finished by it
+    record_rows(out, [(name, result)])
+    return result
+
+
+ROW_FIELDS = ["task", "learner", "steps", "trials", "status", "reason", "final_average_reward",
               "greedy_average_reward", "run_dir"]
+
+
+def record_rows(out: Path, cells: list[tuple[str, dict]], drop=lambda run_dir: False) -> None:
+    """results.csv, rewritten whole (atomically) with a row for each (name, result) of ``cells`` and without
+    the rows whose run_dir ``drop`` names; the other rows as they were."""
+    import csv
+    import io
+
+    from npgpe.training.rundir import atomic_write_text
+
+    rows_file = out / "results.csv"
+    ours = {f"cells/{name}" for name, _ in cells}
     rows = []
     if rows_file.exists():
         with open(rows_file, newline="") as handle:
-            rows = [r for r in csv.DictReader(handle) if r["run_dir"] != f"cells/{name}"]
-    rows.append({"task": task, "learner": method, "steps": steps, "trials": len(runs), "status": "done",
-                 "reason": "", "final_average_reward": result["final_average_reward"],
-                 "greedy_average_reward": result["greedy_average_reward"], "run_dir": f"cells/{name}"})
-    with open(rows_file, "w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=fields, lineterminator="\n")
-        writer.writeheader()
-        writer.writerows(rows)
-    return result
+            rows = [r for r in csv.DictReader(handle) if r["run_dir"] not in ours and not drop(r["run_dir"])]
+    rows += [{"task": result["task"], "learner": result["learner"], "steps": result["steps"],
+              "trials": result["trials"], "status": "done", "reason": "",
+              "final_average_reward": result["final_average_reward"],
+              "greedy_average_reward": result["greedy_average_reward"], "run_dir": f"cells/{name}"}
+             for name, result in cells]
+    text = io.StringIO()
+    writer = csv.DictWriter(text, fieldnames=ROW_FIELDS, lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(rows)
+    atomic_write_text(rows_file, text.getvalue())
 
 
 def stored_cell(out: Path, name: str, runs: int, hparams: dict, implementation: str = "sb3") -> dict | None:
@@ -260,6 +276,8 @@ def run_cell(out: Path, task: str, algorithm: str, steps: int, runs: int, hparam
         trained = [bench_run(task, algorithm, k, runs, steps, hparams, torch_threads, seed_root, implementation)
                    for k in range(runs)]
         result = write_bench_cell(out, name, task, algorithm, steps, trained, hparams, seed_root, implementation)
+    else:
+        record_rows(out, [(name, result)])  # its row, should an interrupt have come between the two
     return result
 
 
@@ -276,6 +294,7 @@ def split_cell(out: Path, task: str, algorithm: str, steps: int, result: dict, s
     name = f"{cell_name(task, algorithm, steps, implementation=implementation)}-runs{split_runs}"
     larger = stored_cell(out, name, split_runs, hparams, implementation)
     if larger is not None:
+        record_rows(out, [(name, larger)])
         return larger
     n = len(final)
     with np.load(out / "cells" / cell_name(task, algorithm, steps, implementation=implementation) / "curves.npz",
@@ -307,8 +326,7 @@ def write_bench_spec(out: Path, runs: int, hparams: dict[str, dict[str, dict]], 
                         for t, algos in _merged(out / bench.BENCH_FILE, "hparams", hparams).items() if any(algos.values())},
             "invocations": invocations}
     if split_runs:
-        before = json.loads((out / bench.BENCH_FILE).read_text()) if (out / bench.BENCH_FILE).exists() else {}
-        spec.update(split_runs=split_runs, split=list(dict.fromkeys([*before.get("split", []), *split])))
+        spec.update(split_runs=split_runs, split=list(split))
     write_json(out / bench.BENCH_FILE, spec)
 
 
@@ -591,12 +609,15 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def bench_cells(args, runs: int, tuned, hparams) -> None:
-    """The --bench cells, into args.bench (held by the caller)."""
+    """The --bench cells, into args.bench (held by the caller); with --split-runs, once every first cell is
+    done (as npgpe bench), each whose runs split gets that many. A larger cell that this invocation does not
+    confirm (its cell no longer splits, or ran under other hyper-parameters, or no --split-runs) leaves the
+    tables: results.csv and bench.json hold what the cells now are."""
     started = time.perf_counter()
     spec_file = args.bench / bench.BENCH_FILE
-    before = json.loads(spec_file.read_text()).get("invocations", []) if spec_file.exists() else []
+    previous = json.loads(spec_file.read_text()) if spec_file.exists() else {}
     used: dict[str, dict[str, dict]] = {}
-    split: list[str] = []
+    done = []
     for task in args.tasks:
         for algorithm in args.algos:
             method = method_name(algorithm, args.implementation)  # a --tuned table's entries are by method
@@ -604,17 +625,30 @@ def bench_cells(args, runs: int, tuned, hparams) -> None:
             used.setdefault(task, {})[method] = point
             result = run_cell(args.bench, task, algorithm, args.steps, runs, point, args.torch_threads,
                               implementation=args.implementation)
-            if args.split_runs:
-                larger = split_cell(args.bench, task, algorithm, args.steps, result, args.split_runs, point,
-                                    args.torch_threads, args.implementation)
-                if larger is not None:
-                    result = larger
-                    split.append(f"{task}/{method} at {args.steps}")
-            print(f"{task:>8} {method}: final {result['final_average_reward']:+.5f}, greedy "
-                  f"{result['greedy_average_reward']:+.5f} per step over {result['trials']} runs, {args.steps} steps")
-            write_bench_spec(args.bench, runs, used,
-                             [*before, {"wall_seconds": time.perf_counter() - started, "tool": "sb3_baselines.py"}],
-                             args.split_runs, split)
+            done.append((task, algorithm, method, point, result))
+            _report_cell(task, method, result, args.steps)
+    handled = {f"{task}/{method} at {args.steps}" for task, _, method, _, _ in done}
+    split = [key for key in previous.get("split", []) if key not in handled]
+    split_runs = args.split_runs or (previous.get("split_runs") if split else None)
+    write_bench_spec(args.bench, runs, used, [*previous.get("invocations", []), {
+        "wall_seconds": time.perf_counter() - started, "tool": "sb3_baselines.py"}], split_runs, split)
+    for task, algorithm, method, point, result in done:
+        larger = split_cell(args.bench, task, algorithm, args.steps, result, args.split_runs, point,
+                            args.torch_threads, args.implementation) if args.split_runs else None
+        base = f"cells/{cell_name(task, algorithm, args.steps, implementation=args.implementation)}-runs"
+        keep = f"{base}{args.split_runs}" if larger is not None else None
+        record_rows(args.bench, [], drop=lambda run_dir, base=base, keep=keep: run_dir.startswith(base)
+                    and run_dir != keep)
+        if larger is not None:
+            split.append(f"{task}/{method} at {args.steps}")
+            _report_cell(task, method, larger, args.steps)
+        write_bench_spec(args.bench, runs, used, [*previous.get("invocations", []), {
+            "wall_seconds": time.perf_counter() - started, "tool": "sb3_baselines.py"}], split_runs, split)
+
+
+def _report_cell(task: str, method: str, result: dict, steps: int) -> None:
+    print(f"{task:>8} {method}: final {result['final_average_reward']:+.5f}, greedy "
+          f"{result['greedy_average_reward']:+.5f} per step over {result['trials']} runs, {steps} steps")
 
 
 def train_cells(args, hparams) -> int:

@@ -450,30 +450,47 @@ def _read_one(out: str | os.PathLike) -> dict[str, Any]:
                     "greedy": np.asarray(result["greedy_average_reward_per_trial"], dtype=float),
                     "curve": np.asarray(curve, dtype=float), "steps": np.asarray(steps),
                     "diverged": bool(result["diverged"] or result["invalid_physics"]),
-                    "hparams": result["hparams"],
+                    "why": _why_stopped(result), "hparams": result["hparams"],
                     # the compute axis (result.json since runs measure it; None before)
                     "cpu_per_step": result.get("cpu_seconds_per_trial_step")}
         except (OSError, ValueError, KeyError, TypeError, AttributeError, RecursionError) as error:
             raise ValueError(f"--report {out}: cannot read {run_dir}: {type(error).__name__}: {error}") from None
-        found[key] = cell if key not in found else _larger(found[key], cell, out, key)
+        if key not in found:
+            found[key] = cell
+            continue
+        found[key], stopped = _larger(found[key], cell, out, key)
+        if stopped:
+            failed.append((*key, stopped))
     # a failed rerun with more runs (--split-runs) of a cell that is there: reported apart, not as missing
     split_failed = [f for f in failed if f[:3] in found]
     return {"cells": found, "failed": [f for f in failed if f[:3] not in found], "split_failed": split_failed,
             "spec": spec}
 
 
-def _larger(one: dict[str, Any], other: dict[str, Any], out: Path, key: tuple) -> dict[str, Any]:
+def _why_stopped(result: dict[str, Any]) -> str:
+    """Why a finished cell's runs stopped early ('' when they ran to the budget)."""
+    if result.get("invalid_physics"):
+        where = result["invalid_physics"]
+        return f"invalid physics in trial {where.get('trial')} at step {where.get('step')}"
+    return str(result.get("reason") or "a trial diverged") if result.get("diverged") else ""
+
+
+def _larger(one: dict[str, Any], other: dict[str, Any], out: Path, key: tuple) -> tuple[dict[str, Any], str]:
     """Of two cells of one method, task and budget (a cell whose runs split and its rerun with more runs,
-    ``--split-runs``), the one with more runs, once the first runs of both are checked to be the same."""
+    ``--split-runs``), the one with more runs, once the first runs of both are checked to be the same; and
+    '' — or, when the rerun stopped early (a trial of a cell that stops stops them all, so its first runs
+    are no longer the first cell's), the first cell and why the rerun stopped."""
     small, large = sorted((one, other), key=lambda c: len(c["final"]))
     n = len(small["final"])
+    if large["diverged"] and not small["diverged"] and small["hparams"] == large["hparams"]:
+        return small, f"the rerun with {len(large['final'])} runs stopped: {large['why']}"
     same = small["hparams"] == large["hparams"] and all(
         np.array_equal(small[s], large[s][:n], equal_nan=True) for s in SCORES)
     if not same:
         task, budget, method = key
         raise ValueError(f"--report {out}: the cells of {task}/{method} at {budget} with {n} and "
                          f"{len(large['final'])} runs differ in their first {n} runs")
-    return large
+    return large, ""
 
 
 def read_bench(out: str | os.PathLike | list) -> dict[str, Any]:

@@ -23,6 +23,7 @@ from npgpe.training import feasibility
 from npgpe.training.config import RESUMABLE_KEYS, Plan, RunConfig, as_config, current_keys, default_hparams
 from npgpe.training.pool import train_all
 from npgpe.training import writer_lock
+from npgpe.algorithms.registry import ran_with as ran_with_hparams
 from npgpe.training.rundir import writing
 
 
@@ -47,11 +48,18 @@ def resolved_config(config: dict[str, Any]) -> dict[str, Any]:
     return resolved
 
 
-def _config_differences(stored: dict[str, Any], given: dict[str, Any]) -> list[str]:
+def _config_differences(stored: dict[str, Any], given: dict[str, Any], ran_with: dict[str, Any] | None = None
+                        ) -> list[str]:
     """'key (stored a, given b)' for each key that may not change on resume; hparams and task options
-    one entry per key (``hparams.alpha``), completed by their defaults when task and learner are the same."""
+    one entry per key (``hparams.alpha``), completed by their defaults when task and learner are the same:
+    the stored ones by what the run ran with (``ran_with``, rundir.stored_ran_with) where that is known, so
+    that a default changed since shows as a difference, not as the stored value."""
     if (stored.get("learner"), stored.get("task")) == (given.get("learner"), given.get("task")):
         stored, given = resolved_config(stored), resolved_config(given)  # else their defaults differ anyway
+        for key in ("hparams", "task_kwargs"):
+            if ran_with and isinstance(ran_with.get(key), dict):
+                stored[key] = ({**ran_with_hparams(given["learner"], ran_with[key])} if key == "hparams"
+                               else dict(ran_with[key]))
     differ = []
     for key in sorted(set(stored) | set(given)):
         a, b = stored.get(key), given.get(key)
@@ -65,15 +73,21 @@ def _config_differences(stored: dict[str, Any], given: dict[str, Any]) -> list[s
     return differ
 
 
+def _ran_with(plan: Plan) -> dict[str, Any]:
+    """The run's hyper-parameters and task options as completed today (config.json's ``ran_with``)."""
+    return json.loads(json.dumps({"hparams": plan.hparams.to_dict(), "task_kwargs": plan.task_options}))
+
+
 def _check_resume(out: Path, config: RunConfig) -> dict[str, Any]:
     """The keys that cannot change on resume must equal the stored ones and the steps may only grow;
     the stored config."""
     stored = rundir.stored_config(out)
-    differ = _config_differences(stored, config.to_json())
+    differ = _config_differences(stored, config.to_json(), rundir.stored_ran_with(out))
     if config.steps == stored.get("steps") and config.window != stored.get("window"):
         differ.append(f"window (stored {stored.get('window')!r}, given {config.window!r})")
     if differ:
-        raise ValueError(f"--resume: the arguments differ from the stored run in {'; '.join(differ)}")
+        raise ValueError(f"--resume: the arguments differ from the stored run in {'; '.join(differ)} (a default "
+                         f"changed since the run began is a difference: give the stored value with --set)")
     if config.steps < stored["steps"]:
         raise ValueError(f"--resume: --steps {config.steps} is smaller than the stored run's {stored['steps']}: "
                          f"a run can be extended, not shortened")
@@ -155,14 +169,14 @@ def _train_into(plan: Plan, out: Path | None, *, resume: bool, force: bool, prog
     elif out is not None:
         rundir.check_run_dir(out, force)
         with rundir.replacing(out) if force else contextlib.nullcontext():
-            rundir.write_config(out, config.to_json())
+            rundir.write_config(out, config.to_json(), _ran_with(plan))
 
     result = train_all(plan, out, resume=resume, progress=progress)
     payload = _payload(plan, result, resume)
     if out is not None:
         _write_outputs(out, config, result, payload)
         if resume and stored != config.to_json():  # extended, or run with other resumable settings
-            rundir.write_config(out, config.to_json())
+            rundir.write_config(out, config.to_json(), _ran_with(plan))
     payload["curves"] = {"steps": result["steps_axis"], "window_reward": result["window_reward"],
                          "param_path": result["param_path"], "scale_path": result["scale_path"]}
     return payload

@@ -250,9 +250,29 @@ def write_curves(out: Path, arrays: dict[str, np.ndarray]) -> None:
     atomic_savez(Path(out) / CURVES, arrays)
 
 
-def write_config(out: Path, config: dict[str, Any]) -> None:
-    """config.json: the run's config and the versions it ran with."""
-    write_json(Path(out) / CONFIG, {"config": config, "versions": versions()})
+def write_config(out: Path, config: dict[str, Any], ran_with: dict[str, Any] | None = None) -> None:
+    """config.json: the run's config, the versions it ran with and, as ``ran_with``, its hyper-parameters
+    and task options completed by the defaults of the day ({"hparams", "task_kwargs"}), so that a resume
+    under later defaults knows what the run ran with."""
+    payload = {"config": config, "versions": versions()}
+    if ran_with is not None:
+        payload["ran_with"] = ran_with
+    write_json(Path(out) / CONFIG, payload)
+
+
+def stored_ran_with(out: Path) -> dict[str, Any] | None:
+    """The stored run's completed hyper-parameters and task options ({"hparams", "task_kwargs"}, either may be
+    absent): config.json's ``ran_with``, or for a run written before it, the hyper-parameters of its
+    result.json; None when neither is there."""
+    with contextlib.suppress(OSError, ValueError, KeyError, TypeError, AttributeError, RecursionError):
+        ran = json.loads((Path(out) / CONFIG).read_text())["ran_with"]
+        if isinstance(ran, dict):
+            return ran
+    with contextlib.suppress(OSError, ValueError, KeyError, TypeError, AttributeError, RecursionError):
+        hparams = json.loads((Path(out) / RESULT).read_text())["hparams"]
+        if isinstance(hparams, dict):
+            return {"hparams": hparams}
+    return None
 
 
 @dataclass

@@ -435,6 +435,29 @@ def test_a_cell_whose_runs_split_gets_more_runs_and_the_report_reads_them(local_
     assert not (tmp_path / "x.md").exists()
 
 
+@pytest.mark.heavy
+def test_a_split_rerun_that_stops_leaves_the_first_cell_and_is_named(local_ray, tmp_path, monkeypatch, capsys):
+    """A cell whose trial diverges stops all its trials, so a rerun with more runs in which a new run
+    diverges no longer starts with the first cell's runs: the report keeps the first cell's runs and names
+    the stopped rerun apart, instead of refusing the whole bench. (VPG(w) at α = 10 on crawler3: the first
+    4 runs finish, the 8-run cell stops at trial 4.)"""
+    table = tmp_path / "hparams.json"
+    table.write_text(json.dumps({"tasks": {"crawler3": {"vpg-w": {"hparams": {"alpha": 10.0}}}}}))
+    monkeypatch.setattr(bench, "splits", lambda final: True)  # as if the 4 runs split; the rule is tested above
+    out = tmp_path / "b"
+    assert main(["bench", "--tasks", "crawler3", "--methods", "vpg-w", "--budget", "300", "--seeds", "4",
+                 "--hparams", str(table), "--out", str(out), "--num-cpus", "1", "--quiet", "--split-runs", "8"]) == 0
+    results = {r["trials"]: json.loads((out / r["run_dir"] / "result.json").read_text()) for r in _rows(out)}
+    assert not results["4"]["diverged"] and results["8"]["diverged"]  # the premise: only the rerun stops
+    data = bench.read_bench(out)
+    assert len(data["cells"][("crawler3", 300, "vpg-w")]["final"]) == 4 and data["failed"] == []
+    assert len(data["split_failed"]) == 1 and data["split_failed"][0][:3] == ("crawler3", 300, "vpg-w")
+    assert "the rerun with 8 runs stopped" in data["split_failed"][0][3]
+    capsys.readouterr()
+    assert main(["bench", "--report", str(out), "--doc", str(tmp_path / "x.md"), "--reps", "20"]) == 0
+    assert "crawler3/vpg-w at 300: the rerun with 8 runs stopped" in (tmp_path / "x.md").read_text()
+
+
 @pytest.mark.parametrize("damage", ["cell result without a key", "results.csv without a column"])
 def test_report_of_a_damaged_bench_is_one_line_and_status_2(bench_dir, tmp_path, capsys, damage):
     import shutil

@@ -249,6 +249,46 @@ def test_a_cell_whose_runs_split_gets_more_runs_and_its_first_runs_are_kept(tmp_
     assert bad.returncode == 2 and "--split-runs" in bad.stderr and bad.stderr.count("\n") == 1, bad.stderr
 
 
+def test_the_split_tables_hold_what_the_cells_now_are(tmp_path, monkeypatch):
+    """results.csv and bench.json after --split-runs: a larger cell that a later invocation does not confirm
+    (another learning rate, whose runs do not split) leaves the tables, so the report reads the new cell;
+    a row lost to an interrupt after the cell's files were written comes back without a rerun."""
+    sys.path.insert(0, str(ROOT / "tools"))
+    import csv
+
+    import sb3_baselines
+    from npgpe.cli import main
+    from npgpe.experiments import bench
+
+    out = tmp_path / "sb3"
+    base = ["--tasks", "lqr", "--algos", "ppo", "--steps", "300", "--bench", str(out), "--runs", "2",
+            "--split-runs", "3", "--hparams", "n_steps=64", "batch_size=32", "n_epochs=1"]
+
+    def rows():
+        with open(out / "results.csv", newline="") as handle:
+            return sorted((r["run_dir"], r["trials"]) for r in csv.DictReader(handle))
+
+    name = f"cells/lqr-ppo-seed{bench.HELD_OUT_SEED}-300"
+    monkeypatch.setattr(bench, "splits", lambda final: True)
+    assert sb3_baselines.main(base) == 0
+    assert rows() == [(name, "2"), (f"{name}-runs3", "3")]
+    assert json.loads((out / bench.BENCH_FILE).read_text())["split"] == ["lqr/ppo at 300"]
+    monkeypatch.setattr(bench, "splits", lambda final: False)
+    assert sb3_baselines.main([*base, "learning_rate=1e-3"]) == 0  # a retuned rate whose runs do not split
+    assert rows() == [(name, "2")]
+    spec = json.loads((out / bench.BENCH_FILE).read_text())
+    assert spec["split"] == [] and spec["split_runs"] == 3  # as npgpe bench: the rule ran, none split
+    assert bench.read_bench(out)["cells"][("lqr", 300, "ppo")]["hparams"]["learning_rate"] == 1e-3
+    doc = tmp_path / "LEADERBOARD.md"
+    assert main(["bench", "--report", str(out), "--doc", str(doc), "--reps", "20"]) == 0
+
+    (out / "results.csv").write_text("task,learner,steps,trials,status,reason,final_average_reward,"
+                                     "greedy_average_reward,run_dir\n")  # as if interrupted before the row
+    stamp = (out / name / "result.json").stat().st_mtime_ns
+    assert sb3_baselines.main([*base, "learning_rate=1e-3"]) == 0
+    assert rows() == [(name, "2")] and (out / name / "result.json").stat().st_mtime_ns == stamp
+
+
 def test_sb3_learning_rate_tuning_chooses_the_best_cell_and_the_bench_uses_it(tmp_path):
     """--tune: nine learning rates around SB3's 3e-4, each a cell of the tuning seed, then the leaderboard's
     extension rounds toward an edge; the table names the rate whose runs have the best lower quartile of

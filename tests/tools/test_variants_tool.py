@@ -142,6 +142,6 @@ def test_a_stored_run_is_reused_only_under_the_hyper_parameters_it_ran_with():
     assert all(found(then, r) for r in rows)
     today = cv.parse([])
     assert [found(today, r) for r in rows] == [r["method"] == "npg-w" for r in rows]
-    for bad in ("npg-x:alpha=1", "npg-u:fisher_rate=-1", "fisher_rate=0"):
+    for bad in ("npg-x:alpha=1", "npg-u:fisher_rate=-1", "fisher_rate=0", "npg-u:alpha=0.5"):  # α: the grid's
         with pytest.raises(cv.UsageError, match="--set"):
             cv.parse(["--set", bad])

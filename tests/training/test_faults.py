@@ -172,6 +172,29 @@ RESUME_CHANGES = {  # id: (flags replaced, flags added, words the line must hold
 }
 
 
+def test_a_run_begun_under_other_defaults_resumes_with_what_it_ran_with(tmp_path, capsys):
+    """A run written before a learner default changed (here the crawler's NPG(u) trust_kl, 0 then 10; its
+    config.json holds no ``ran_with``, its result.json the hyper-parameters it ran with): resuming without
+    the old value is a one-line error naming the change, not a failure inside the checkpoint; with it,
+    the run extends to what a run begun with it gives, bit for bit."""
+    base = {"task": "crawler", "learner": "npg-u", "trials": 2, "seed": 5, "workers": 1, "window": 100}
+    out = tmp_path / "run"
+    runner.train({**base, "steps": 1000, "hparams": {"trust_kl": 0.0}, "checkpoint_every": 1000}, out)
+    stored = json.loads((out / "config.json").read_text())
+    assert stored["ran_with"]["hparams"]["trust_kl"] == 0.0  # written today, so such a resume needs nothing
+    stored["config"]["hparams"] = {}  # as written before the default changed: the run gave no trust_kl
+    del stored["ran_with"]
+    (out / "config.json").write_text(json.dumps(stored))
+    before = _snapshot(out)
+    with pytest.raises(ValueError, match=r"hparams\.trust_kl \(stored 0\.0, given 10\.0\)"):
+        runner.train({**base, "steps": 3000}, out, resume=True)
+    assert _snapshot(out) == before
+    resumed = runner.train({**base, "steps": 3000, "hparams": {"trust_kl": 0.0}}, out, resume=True)
+    fresh = runner.train({**base, "steps": 3000, "hparams": {"trust_kl": 0.0}})
+    assert resumed["final_average_reward_per_trial"] == fresh["final_average_reward_per_trial"]
+    assert np.array_equal(resumed["curves"]["window_reward"], fresh["curves"]["window_reward"])
+
+
 @pytest.mark.parametrize("change", list(RESUME_CHANGES))
 def test_resume_with_other_arguments_is_one_line_exit_2_and_writes_nothing(tmp_path, capsys, finished, change):
     replaced, added, named = RESUME_CHANGES[change]
