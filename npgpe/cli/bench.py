@@ -98,6 +98,10 @@ def run(args) -> int:
         print(bench.format_choice(report["table"]))
         print(f"bench: the chosen hyper-parameters are in {args.out / bench.TUNE_FILE} (pass it as --hparams)",
               file=sys.stderr)
+    if report.get("untuned"):
+        print(f"bench: note: {args.hparams or bench.DEFAULT_HPARAMS} has no tuned hyper-parameters for "
+              f"{', '.join(report['untuned'])}: those cells ran the registered defaults (tune them with --tune, then "
+              "pass its hparams.json as --hparams); the report says so", file=sys.stderr)
     print(sweep.final_line(report).replace("sweep:", "bench:", 1), file=sys.stderr)
     return 1 if report["failed"] else 0
 

@@ -26,10 +26,12 @@ optimum" on every task (a plain score / optimum would invert on the LQR, whose r
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import math
 import os
+import re
 from pathlib import Path
 from typing import Any
 
@@ -167,6 +169,7 @@ def run_bench(task_names: str, methods: str, budgets: str, runs: int, out: str |
                                                 + report["trial_steps_per_second"] * report["wall_seconds"]) / wall
             report["wall_seconds"], report["ran"] = wall, first["ran"] + report["ran"]
             report["reused"] -= len(first["ran"])
+        report["untuned"] = [t for t in chosen_tasks if t not in hparams]
         _write_invocation(out, previous, report, chosen_tasks, chosen, chosen_budgets, runs, hparams, num_cpus,
                           split_runs, [cell_key(c) for c in more])
     return report
@@ -212,6 +215,8 @@ def _write_invocation(out: Path, previous, report, chosen_tasks, chosen, chosen_
             "seed": HELD_OUT_SEED, "greedy_steps": GREEDY_STEPS, "hparams": hparams, "invocations": invocations}
     if split_runs:
         spec.update(split_runs=split_runs, split=list(split))
+    if report.get("untuned"):  # tasks whose cells ran the registered defaults: the table had none for them
+        spec["untuned_tasks"] = report["untuned"]
     write_json(out / BENCH_FILE, spec)
 
 
@@ -253,6 +258,24 @@ def _row_scores(row: dict[str, Any], score: str, out: Path | None) -> list[float
     return [float(row.get(f"{score}_average_reward", math.nan))]
 
 
+def _survived(row: dict[str, Any], out: Path | None) -> tuple[int, int]:
+    """How long a diverged tuning cell ran: (finite windows of its curve, the step its stop names), for
+    ranking points that all diverged; (0, 0) where neither can be read."""
+    windows = step = 0
+    if out is not None and row.get("run_dir"):
+        with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
+            with np.load(out / row["run_dir"] / "curves.npz", allow_pickle=False) as curves:
+                windows = int(np.isfinite(curves["window_reward"]).all(axis=0).sum())
+        with contextlib.suppress(OSError, ValueError, KeyError, TypeError, AttributeError):
+            stored = json.loads((out / row["run_dir"] / "result.json").read_text())
+            where = (stored.get("invalid_physics") or {}).get("step")
+            if where is None:
+                found = re.search(r"step (\d+)", str(stored.get("stop_reason") or ""))
+                where = found and found.group(1)
+            step = int(where or 0)
+    return windows, step
+
+
 def _centre(centres: dict[str, dict[str, dict[str, Any]]] | None, task: str, method: str) -> dict[str, Any] | None:
     """A method's values in an ``around`` table: None without a table (the 3 × 3 grid), {} for a method
     the table leaves out (the reduced grid around its defaults)."""
@@ -286,9 +309,22 @@ def _entry(task: str, method: str, members: list[dict[str, Any]], budget: int, t
                           **{k: "held" if k in (centre or {}) else "held: default" for k in held}},
                  "source": f"npgpe bench --tune: the best lower quartile of the {score} score over "
                            f"{trials} trials, of {len(members)} grid points x {budget} steps on seed {TUNING_SEED}"}
+    elif any(r["status"] == "done" for r in members):
+        # every point diverged: the one that ran longest, so that the extension rounds look beyond it as they
+        # would beyond a best point (toward smaller steps, if that is where it lies), and the held-out runs
+        # run there (and count as the worst where they diverge again), not at defaults that diverged too
+        done = [r for r in members if r["status"] == "done"]
+        best = max(done, key=lambda r: _survived(r, out))
+        _, status = tuning.extension(method, task, point(best), [point(r) for r in members], centre)
+        entry = {"hparams": point(best), "all_diverged": True,
+                 "axes": {**{k: (v if v != "edge" else ("edge" if rounds_left else "edge: rounds"))
+                             for k, v in status.items()},
+                          **{k: "held" if k in (centre or {}) else "held: default" for k in held}},
+                 "source": f"npgpe bench --tune: all {len(members)} grid points x {budget} steps on seed "
+                           f"{TUNING_SEED} diverged; the one that ran longest ({_survived(best, out)[1]} steps)"}
     else:
-        entry = {"hparams": {}, "source": f"registered defaults: all {len(members)} tuning points diverged "
-                                          f"or failed (seed {TUNING_SEED})"}
+        entry = {"hparams": {}, "source": f"registered defaults: all {len(members)} tuning points failed "
+                                          f"(seed {TUNING_SEED})"}
     entry["grid"] = {tuning.point_key(point(r)): (float(r[f"{score}_average_reward"]) if r["status"] == "done"
                                                   else None) for r in members}
     return entry
@@ -520,6 +556,8 @@ def read_bench(out: str | os.PathLike | list) -> dict[str, Any]:
         for key in ("tasks", "methods", "budgets"):
             spec[key] += [v for v in theirs.get(key, []) if v not in spec[key]]
         spec["runs"].append(theirs.get("runs"))
+        spec.setdefault("untuned_tasks", []).extend(t for t in theirs.get("untuned_tasks", [])
+                                                    if t not in spec["untuned_tasks"])
         if theirs.get("split_runs"):
             spec.setdefault("split_runs", []).append(theirs["split_runs"])
             spec.setdefault("split", []).extend(theirs.get("split", []))

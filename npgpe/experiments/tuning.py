@@ -204,7 +204,8 @@ def extend(grid_axes: list[Axis], best: dict[str, Any], tried: list[dict[str, An
 
 
 def lower_quartile(scores) -> float:
-    return float(np.quantile(np.asarray(scores, dtype=float), QUANTILE))
+    with np.errstate(invalid="ignore"):  # every trial at −inf (a point whose runs all lack a score): NaN
+        return float(np.quantile(np.asarray(scores, dtype=float), QUANTILE))
 
 
 def lower_quartiles(points: list[dict[str, Any]]) -> list[float]:

@@ -172,10 +172,41 @@ def test_the_choice_is_the_best_finite_point_and_never_a_diverged_one(tmp_path):
     entry = table["tasks"]["lqr"]["npg-w"]
     assert entry["hparams"] == grid[7] and entry["tuning_final_average_reward"] == -0.5  # "beta" left out
     assert len(entry["grid"]) == 9 and entry["grid"][json.dumps(grid[2], sort_keys=True)] is None
-    assert table["tasks"]["lqr"]["ars"]["hparams"] == {}  # nothing eligible: the registered defaults
+    ars = bench.tuning_grid("ars", "lqr")
+    # nothing eligible, every point diverged: the one that ran longest (here none says: the first)
+    assert table["tasks"]["lqr"]["ars"]["hparams"] == ars[0] and table["tasks"]["lqr"]["ars"]["all_diverged"]
     assert "diverged" in table["tasks"]["lqr"]["ars"]["source"]
     (tmp_path / "table.json").write_text(json.dumps(table))
-    assert bench.load_hparams(tmp_path / "table.json") == {"lqr": {"npg-w": grid[7], "ars": {}}}
+    assert bench.load_hparams(tmp_path / "table.json") == {"lqr": {"npg-w": grid[7], "ars": ars[0]}}
+
+
+def test_when_every_point_diverged_the_choice_is_the_one_that_ran_longest_and_its_edge_extends(tmp_path):
+    """Every tuning point diverged (VPG(w) on Hopper, say): the entry is the point whose run lasted longest
+    (its curve's finite windows, then the step its stop names), marked all_diverged, and the extension
+    rule reads its axes as it reads a best point's, so the rounds look beyond it; failed cells alone
+    leave the registered defaults."""
+    grid = bench.tuning_grid("npg-w", "lqr")
+    rows = []
+    for i, point in enumerate(grid):
+        cell = tmp_path / "cells" / f"c{i}"
+        cell.mkdir(parents=True)
+        windows = np.full((2, 10), np.nan)
+        windows[:, :3 if i == 4 else 1] = 0.5  # point 4's runs lasted three windows, the others one
+        np.savez(cell / "curves.npz", window_reward=windows)
+        step = 100 + i  # among the one-window points, the later stop ranks higher
+        (cell / "result.json").write_text(json.dumps({"stop_reason": f"npg-w: trace of trial 1 is not finite "
+                                                                     f"after step {step}", "invalid_physics": None}))
+        rows.append({**_tuning_row("lqr", "npg-w", float("nan"), point, diverged=True), "run_dir": f"cells/c{i}"})
+    entry = bench.choose(rows, budget=500, trials=2, out=tmp_path, rounds_left=True)["tasks"]["lqr"]["npg-w"]
+    assert entry["hparams"] == grid[4] and entry["all_diverged"] and "104 steps" in entry["source"]
+    for row in rows:
+        row["final_average_reward"] = float("nan")
+    (tmp_path / "cells" / "c4" / "curves.npz").unlink()  # without its curve, the latest stop: point 8
+    entry = bench.choose(rows, budget=500, trials=2, out=tmp_path, rounds_left=True)["tasks"]["lqr"]["npg-w"]
+    assert entry["hparams"] == grid[8]
+    assert set(entry["axes"].values()) <= {"interior", "edge", "edge: bound"} and "edge" in entry["axes"].values()
+    failed = [_tuning_row("lqr", "npg-w", float("nan"), p, status="failed") for p in grid]
+    assert bench.choose(failed, budget=500, trials=2)["tasks"]["lqr"]["npg-w"]["hparams"] == {}
 
 
 @pytest.mark.heavy
@@ -511,3 +542,20 @@ def test_a_suite_task_is_normalised_by_the_published_ars_return_from_whole_zero_
         returns.append(total)
         env.close()
     assert low == pytest.approx(np.mean(returns), rel=0.05) and 0 < low < reference
+
+
+
+@pytest.mark.heavy
+def test_a_held_out_bench_on_a_task_the_table_does_not_tune_says_so(local_ray, tmp_path, capsys):
+    """A held-out bench on a task its --hparams table does not tune (the default table holds the crawlers and
+    the LQR only; here a table of the crawler alone) runs the registered defaults there: the command's last
+    lines and the report name the task."""
+    table = tmp_path / "hparams.json"
+    table.write_text(json.dumps({"tasks": {"crawler": {"npg-w": {"hparams": {"alpha": 0.1}}}}}))
+    out = tmp_path / "b"
+    assert main(["bench", "--tasks", "lqr", "--methods", "npg-w", "--budget", "300", "--seeds", "2",
+                 "--hparams", str(table), "--out", str(out), "--quiet", "--num-cpus", "1"]) == 0
+    assert "has no tuned hyper-parameters for lqr:" in capsys.readouterr().err
+    assert json.loads((out / bench.BENCH_FILE).read_text())["untuned_tasks"] == ["lqr"]
+    assert main(["bench", "--report", str(out), "--doc", str(tmp_path / "x.md"), "--reps", "20"]) == 0
+    assert "Not tuned: the cells of lqr ran every method's registered defaults" in (tmp_path / "x.md").read_text()
