@@ -413,7 +413,8 @@ def tune(out: Path, task_names: list[str], algorithms: list[str], steps: int, ru
                 **({"around": {"learning_rate": centre, "from": around_source}} if around is not None else {}),
                 "grid": {f"{rate:g}": r["final_average_reward"] for rate, r in results.items()}}
     doc = {"description": "Learning rates of Stable-Baselines3's algorithms per task, chosen by "
-                          "tools/sb3_baselines.py --tune with the leaderboard's tuning rule (docs/LEADERBOARD.md)",
+                          "tools/sb3_baselines.py --tune with the leaderboard's tuning rule (docs/LEADERBOARD.md); "
+                          "'tuning' is the last invocation's, each entry's 'source' says how it was tuned",
            "tuning": {"seed": bench.TUNING_SEED, "budget": steps, "trials": runs,
                       "learning_rates": learning_rates(reduced) if around is None else "around each entry's",
                       "reduced": reduced, "rounds": tuning.ROUNDS, "quantile": tuning.QUANTILE,
