@@ -18,7 +18,14 @@ from npgpe.algorithms.distributions import upper_indices
 
 
 class DivergedError(FloatingPointError):
-    """θ of some trial became non-finite."""
+    """θ of some trial became non-finite; ``trial``: that trial's index among the learner's (None: unknown)."""
+
+    def __init__(self, message: str, trial: int | None = None):
+        super().__init__(message)
+        self.trial = trial
+
+    def __reduce__(self):  # crosses from a worker process with its trial
+        return type(self), (str(self), self.trial)
 
 
 def number(default, low=-math.inf, high=math.inf, low_open=False, high_open=False, integer=False, doc="",
@@ -244,7 +251,7 @@ class LearnerBase:
             if not finite.all():
                 trial = int(np.flatnonzero(~finite)[0])
                 raise DivergedError(f"{self.name}: {label} of trial {trial} is not finite after step "
-                                    f"{int(self.steps[trial]) + 1}")
+                                    f"{int(self.steps[trial]) + 1}", trial)
 
     def _updated_baseline(self, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(b_{t−1} used at step t, b_t); b_0 := r_1."""

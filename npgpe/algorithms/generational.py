@@ -118,7 +118,7 @@ class Generational(LearnerBase):
             raise ValueError(f"{self.name}: tell() needs a preceding ask()")
         if not np.all(np.isfinite(r)):
             trial = int(np.flatnonzero(~np.isfinite(r))[0])
-            raise DivergedError(f"{self.name}: reward of trial {trial} is not finite at step {int(self.steps[trial]) + 1}")
+            raise DivergedError(f"{self.name}: reward of trial {trial} is not finite at step {int(self.steps[trial]) + 1}", trial)
         self.score_sums[np.arange(self.n_trials), self.candidate] += r - self.shift if self.shift else r
         self.held = self.held + 1
         self.steps = self.steps + 1
@@ -144,7 +144,7 @@ class Generational(LearnerBase):
             for label, value in update.items():
                 if not np.all(np.isfinite(value)):
                     raise DivergedError(f"{self.name}: {label} of trial {k} is not finite after step "
-                                        f"{int(self.steps[k])}")
+                                        f"{int(self.steps[k])}", int(k))
         self._commit(trials, updates)
         self.score_sums[last] = 0.0
         self.candidate[last] = 0

@@ -97,7 +97,7 @@ class NACU(ControlExploration, LearnerBase):
             raise ValueError(f"{self.name}: learn() needs a preceding act()")
         if not np.all(np.isfinite(r)):
             trial = int(np.flatnonzero(~np.isfinite(r))[0])
-            raise DivergedError(f"{self.name}: reward of trial {trial} is not finite at step {int(self.steps[trial]) + 1}")
+            raise DivergedError(f"{self.name}: reward of trial {trial} is not finite at step {int(self.steps[trial]) + 1}", trial)
         _, self.baseline = self._updated_baseline(r)
         self.pending_reward = r.copy()
         self.has_reward = np.array(True)

@@ -198,7 +198,7 @@ class NPGWLowRank(NPGW):
                     x_d = x_U = np.array(np.nan)
             if not (np.all(np.isfinite(x_d)) and np.all(np.isfinite(x_U))):
                 raise DivergedError(f"{self.name}: the exploration covariance D² + UUᵀ of trial {k} ran away "
-                                    f"(its natural gradient is not finite) at step {int(self.steps[k]) + 1}")
+                                    f"(its natural gradient is not finite) at step {int(self.steps[k]) + 1}", int(k))
             w_tilde[k] = w + delta
             g[k, :n], g[k, n:2 * n], g[k, 2 * n:] = delta, x_d, x_U.ravel()  # line 5
         return w_tilde, g

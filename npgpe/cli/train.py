@@ -135,6 +135,15 @@ def run(args) -> int:
     return _summary(args, out, payload)
 
 
+def _which(payload: dict) -> str:
+    """'; trials 4, 6 of 8 stopped, the others ran to the end' (each stopped trial stops alone)."""
+    stopped = payload.get("stopped_trials") or []
+    if not stopped or len(stopped) == payload["trials"]:
+        return ""
+    return (f"; trial{'s' if len(stopped) > 1 else ''} {', '.join(map(str, stopped))} of {payload['trials']} "
+            f"stopped, the others ran to the end")
+
+
 def _summary(args, out: Path, payload: dict) -> int:
     """The finished run's line (its rewards and speed, or why it stopped) and the exit status."""
     if payload.get("already_finished"):
@@ -148,7 +157,7 @@ def _summary(args, out: Path, payload: dict) -> int:
         print(f"{out}: final average {score} {payload['final_average_reward']:.6g}, "
               f"greedy {payload['greedy_average_reward']:.6g}, "
               f"{payload['trial_steps_per_second']:.0f} trial-steps/s"
-              + (f", STOPPED: {payload['stop_reason']}" if stopped else ""))
+              + (f", STOPPED: {payload['stop_reason']}{_which(payload)}" if stopped else ""))
     elif stopped:
-        print(f"{out}: stopped: {payload['stop_reason']}", file=sys.stderr)
+        print(f"{out}: stopped: {payload['stop_reason']}{_which(payload)}", file=sys.stderr)
     return EXIT_DIVERGED if stopped else 0

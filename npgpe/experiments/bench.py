@@ -246,6 +246,11 @@ def tune_cells(task_names: list[str], methods: list[str], budget: int, trials: i
                           else tuning_grid(method, task))]
 
 
+def _per_trial(row: dict[str, Any], out: Path | None) -> bool:
+    """Whether a tuning row's run directory (and so its per-trial scores) can be read."""
+    return out is not None and bool(row.get("run_dir")) and (out / row["run_dir"] / "result.json").is_file()
+
+
 def _row_scores(row: dict[str, Any], score: str, out: Path | None) -> list[float]:
     """The per-trial scores of a tuning row: from its run's result.json when there is one, else the row's
     mean (one number)."""
@@ -294,8 +299,11 @@ def _entry(task: str, method: str, members: list[dict[str, Any]], budget: int, t
 
     scores = [_row_scores(r, score, out) for r in members]
     # a trial without a score counts as the worst (tuning.select); a point with none is not a choice
-    candidates = [{"scores": trials_, "eligible": r["status"] == "done" and not r["diverged"]
-                   and bool(np.isfinite(trials_).any())} for r, trials_ in zip(members, scores)]
+    # a trial without a score (it stopped: it stops alone, its point's other trials keep theirs) counts as
+    # the worst (tuning.select); a point is a choice with one trial scored, or, known only by its row's
+    # mean, with that mean finite and nothing stopped
+    candidates = [{"scores": trials_, "eligible": r["status"] == "done" and bool(np.isfinite(trials_).any())
+                   and (_per_trial(r, out) or not r["diverged"])} for r, trials_ in zip(members, scores)]
     chosen = tuning.select(candidates)
     entry: dict[str, Any]
     if chosen is not None:
@@ -518,10 +526,10 @@ def _larger(one: dict[str, Any], other: dict[str, Any], out: Path, key: tuple) -
     are no longer the first cell's), the first cell and why the rerun stopped."""
     small, large = sorted((one, other), key=lambda c: len(c["final"]))
     n = len(small["final"])
-    if large["diverged"] and not small["diverged"] and small["hparams"] == large["hparams"]:
-        return small, f"the rerun with {len(large['final'])} runs stopped: {large['why']}"
     same = small["hparams"] == large["hparams"] and all(
         np.array_equal(small[s], large[s][:n], equal_nan=True) for s in SCORES)
+    if not same and large["diverged"] and not small["diverged"] and small["hparams"] == large["hparams"]:
+        return small, f"the rerun with {len(large['final'])} runs stopped: {large['why']}"
     if not same:
         task, budget, method = key
         raise ValueError(f"--report {out}: the cells of {task}/{method} at {budget} with {n} and "

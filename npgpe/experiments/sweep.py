@@ -107,6 +107,8 @@ def _stored_result(cell_dir: Path, cid: str) -> dict[str, Any] | None:
     try:
         config = current_keys(json.loads((cell_dir / "config.json").read_text())["config"])
         result = json.loads((cell_dir / "result.json").read_text())
+        if (result.get("diverged") or result.get("invalid_physics")) and "stopped_trials" not in result:
+            return None  # it stopped before a trial stopped alone: its other trials' numbers were lost, rerun it
         return result if cell_id(make_config(**config)) == cid else None
     except (OSError, KeyError, TypeError, ValueError, AttributeError, RecursionError):
         return None

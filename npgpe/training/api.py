@@ -209,6 +209,8 @@ def _payload(plan: Plan, result: dict[str, Any], resume: bool) -> dict[str, Any]
         "cpu_seconds_per_trial_step": result["train_cpu_seconds"] / trial_steps if trial_steps else None,
         "diverged": result["diverged"],
         "invalid_physics": result["invalid_physics"],
+        # the trials that stopped, each alone; the others' numbers are theirs (training.loop.train_chunk_alone)
+        "stopped_trials": result["stopped_trials"],
         "versions": rundir.versions(),
     }
     if result["stop_reason"]:

@@ -7,9 +7,10 @@ builds one chunk of trials from the plan, runs the loop and scores the result.
 
 from __future__ import annotations
 
+
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Callable
 
@@ -267,6 +268,38 @@ def train_chunk(plan: Plan, index: int = 0, run_dir: Path | None = None, resume:
         return _train_chunk(plan, index, run_dir, resume, progress, callbacks)
 
 
+def train_chunk_alone(plan: Plan, index: int = 0, run_dir: Path | None = None, resume: bool = False,
+                      progress: Callable[[int, float], None] | None = None) -> list[dict[str, Any]]:
+    """:func:`train_chunk`, where a trial that stops (diverges, or its physics turns invalid) stops alone:
+    the chunk's other trials train again without it, from the start and without checkpoints or a
+    recording, and end as they would in any batch (trial k's numbers depend on k alone: K trials in one
+    learner equal K single-trial learners bit for bit), so a run's numbers do not depend on how its
+    trials are split over workers. The chunk's results as parts: each stopped trial's own (its curve
+    up to the stop, NaN scores), then the rest."""
+    part = train_chunk(plan, index, run_dir, resume, progress)
+    parts = []
+    while part["stopped"] and "interrupted" not in part:
+        trials = [int(k) for k in part["trials"]]
+        stop = part["stopped"]
+        stopped = stop.get("trial") if "invalid_physics" not in stop else stop["invalid_physics"]["trial"]
+        if stopped is None or int(stopped) not in trials or len(trials) == 1:
+            break
+        parts.append(_rows(part, [trials.index(int(stopped))]))
+        rest = replace(plan, chunks=(tuple(k for k in trials if k != int(stopped)),))
+        spent = part["train_seconds"]
+        part = train_chunk(rest, 0, None, False, progress)
+        if "interrupted" not in part:
+            part["train_seconds"] += spent  # one after the other, in this process
+    return [*parts, part]
+
+
+def _rows(part: dict[str, Any], rows: list[int]) -> dict[str, Any]:
+    """A chunk's result cut to some of its trials (the per-trial arrays' rows; the rest as it is)."""
+    n = len(part["trials"])
+    return {key: value[rows] if isinstance(value, np.ndarray) and value.ndim and len(value) == n else value
+            for key, value in part.items()}
+
+
 def _train_chunk(plan, index, run_dir, resume, progress, callbacks) -> dict[str, Any]:
     config = plan.config
     chunk = Chunk.build(plan, index)
@@ -302,7 +335,8 @@ def _run_steps(chunk: Chunk, start: int, callbacks: list[Callback], checkpoints)
         train_steps(chunk, start, callbacks, checkpoints)
         return {}
     except DivergedError as error:
-        return {"diverged": True, "reason": str(error)}
+        return {"diverged": True, "reason": str(error),
+                "trial": None if error.trial is None else int(chunk.trials[error.trial])}
     except InvalidPhysicsError as error:
         return {"invalid_physics": {"step": error.step, "trial": error.trial, "reason": error.reason}}
     except Interrupted as error:

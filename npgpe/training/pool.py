@@ -33,7 +33,7 @@ import numpy as np
 import tasks
 from npgpe import algorithms, controllers
 from npgpe.training.config import Plan, RunConfig
-from npgpe.training.loop import check_resumable, train_chunk
+from npgpe.training.loop import check_resumable, train_chunk_alone
 from npgpe.training.signals import STOP, Interrupted
 
 _PROGRESS = None  # a worker's shared counter of trial-steps
@@ -97,7 +97,7 @@ def _worker(args):
         with _PROGRESS.get_lock():
             _PROGRESS.value += n * chunk_trials
 
-    return train_chunk(plan, chunk, run_dir, resume, progress if report else None)
+    return train_chunk_alone(plan, chunk, run_dir, resume, progress if report else None)
 
 
 def train_all(plan: Plan | RunConfig, run_dir: Path | None = None, resume: bool = False,
@@ -118,11 +118,12 @@ def train_all(plan: Plan | RunConfig, run_dir: Path | None = None, resume: bool 
     if resume and run_dir is not None:
         check_resumable(plan, run_dir)
     if n_chunks == 1:
-        parts = [train_chunk(plan, 0, run_dir, resume,
-                             None if progress is None else lambda n, reward: progress(n * config.trials, reward))]
+        parts = train_chunk_alone(plan, 0, run_dir, resume,
+                                  None if progress is None else lambda n, reward: progress(n * config.trials, reward))
         signum = STOP.signum
     else:
-        parts, signum = _run_pool(plan, n_chunks, run_dir, resume, progress)
+        chunks, signum = _run_pool(plan, n_chunks, run_dir, resume, progress)
+        parts = [part for chunk in chunks for part in chunk]  # each chunk's parts: its stopped trials, the rest
     interrupted = [int(p["interrupted"]) for p in parts if "interrupted" in p]
     if interrupted or signum is not None:
         raise Interrupted(signum or signal.SIGINT, min(interrupted or [config.steps]))
@@ -139,6 +140,8 @@ def train_all(plan: Plan | RunConfig, run_dir: Path | None = None, resume: bool 
     # the earliest, as one chunk of all the trials would have stopped there
     merged["invalid_physics"] = min(invalid, key=lambda v: (v["step"], v["trial"])) if invalid else None
     merged["stop_reason"] = next((stop.get("reason") or stop["invalid_physics"]["reason"] for stop in stops), None)
+    # the trials that stopped, each alone (train_chunk_alone): the others ran to the end
+    merged["stopped_trials"] = sorted(int(k) for p in parts if p["stopped"] for k in p["trials"])
     merged["hparams"] = parts[0]["hparams"]
     merged["wall_seconds"] = wall
     merged["train_seconds"] = max(p["train_seconds"] for p in parts)  # the chunks train side by side

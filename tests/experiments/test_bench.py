@@ -467,23 +467,37 @@ def test_a_cell_whose_runs_split_gets_more_runs_and_the_report_reads_them(local_
 
 
 @pytest.mark.heavy
-def test_a_split_rerun_that_stops_leaves_the_first_cell_and_is_named(local_ray, tmp_path, monkeypatch, capsys):
-    """A cell whose trial diverges stops all its trials, so a rerun with more runs in which a new run
-    diverges no longer starts with the first cell's runs: the report keeps the first cell's runs and names
-    the stopped rerun apart, instead of refusing the whole bench. (VPG(w) at α = 10 on crawler3: the first
-    4 runs finish, the 8-run cell stops at trial 4.)"""
+def test_a_split_rerun_whose_new_run_diverges_keeps_the_first_runs(local_ray, tmp_path, monkeypatch, capsys):
+    """A trial that diverges stops alone (training.loop.train_chunk_alone), so a rerun with more runs in which
+    a new run diverges still starts with the first cell's runs bit for bit: the report reads the larger cell,
+    the diverged run counted as such. A larger cell written before trials stopped alone (every run NaN) is
+    not the first cell's continuation: the report keeps the first cell's runs and names the rerun apart.
+    (VPG(w) at α = 10 on crawler3: the 4-run cell finishes, run 4 of the 8 diverges at step 15.)"""
     table = tmp_path / "hparams.json"
     table.write_text(json.dumps({"tasks": {"crawler3": {"vpg-w": {"hparams": {"alpha": 10.0}}}}}))
     monkeypatch.setattr(bench, "splits", lambda final: True)  # as if the 4 runs split; the rule is tested above
     out = tmp_path / "b"
     assert main(["bench", "--tasks", "crawler3", "--methods", "vpg-w", "--budget", "300", "--seeds", "4",
                  "--hparams", str(table), "--out", str(out), "--num-cpus", "1", "--quiet", "--split-runs", "8"]) == 0
-    results = {r["trials"]: json.loads((out / r["run_dir"] / "result.json").read_text()) for r in _rows(out)}
-    assert not results["4"]["diverged"] and results["8"]["diverged"]  # the premise: only the rerun stops
+    rows = {r["trials"]: r for r in _rows(out)}
+    results = {n: json.loads((out / r["run_dir"] / "result.json").read_text()) for n, r in rows.items()}
+    assert not results["4"]["diverged"] and results["8"]["diverged"] and 4 in results["8"]["stopped_trials"]
+    assert results["8"]["final_average_reward_per_trial"][:4] == results["4"]["final_average_reward_per_trial"]
+    data = bench.read_bench(out)
+    cell = data["cells"][("crawler3", 300, "vpg-w")]
+    assert len(cell["final"]) == 8 and not np.isfinite(cell["final"][4]) and data["split_failed"] == []
+    analysis = leaderboard.analyse(out, reps=20)
+    assert analysis["results"][(300, "final")]["per_task"]["crawler3"]["diverged"]["vpg-w"] == \
+        int(np.sum(~np.isfinite(cell["final"])))
+
+    old = results["8"]  # as such a cell was written before: every run NaN, no stopped_trials
+    old["final_average_reward_per_trial"] = [float("nan")] * 8
+    old["greedy_average_reward_per_trial"] = [float("nan")] * 8
+    del old["stopped_trials"]
+    (out / rows["8"]["run_dir"] / "result.json").write_text(json.dumps(old))
     data = bench.read_bench(out)
     assert len(data["cells"][("crawler3", 300, "vpg-w")]["final"]) == 4 and data["failed"] == []
-    assert len(data["split_failed"]) == 1 and data["split_failed"][0][:3] == ("crawler3", 300, "vpg-w")
-    assert "the rerun with 8 runs stopped" in data["split_failed"][0][3]
+    assert len(data["split_failed"]) == 1 and "the rerun with 8 runs stopped" in data["split_failed"][0][3]
     capsys.readouterr()
     assert main(["bench", "--report", str(out), "--doc", str(tmp_path / "x.md"), "--reps", "20"]) == 0
     assert "crawler3/vpg-w at 300: the rerun with 8 runs stopped" in (tmp_path / "x.md").read_text()

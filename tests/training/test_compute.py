@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from npgpe.training import Plan, RunConfig, train, train_chunk
+from npgpe.training.loop import train_chunk_alone
 from npgpe.training.callbacks import Callback
 
 
@@ -52,15 +53,19 @@ def test_the_run_reports_cpu_seconds_per_trial_step(tmp_path):
 
 def test_a_run_that_stops_early_counts_the_steps_it_took():
     """VPG(w) on Swimmer with its defaults overflows its trace (docs/SUITE.md): its rates divide by the
-    steps it took before it stopped, all trials, not by the budget."""
+    steps it took before it stopped, all trials, not by the budget; a trial stops alone and the others
+    train again without it, and those steps count too."""
     config = RunConfig(task="swimmer", learner="vpg-w", steps=3000, trials=3, seed=3000, workers=1, window=100,
                        greedy_steps=0)
     part = train_chunk(Plan.resolve(config))
     assert part["stopped"].get("diverged"), part["stopped"]
     step = int(re.search(r"after step (\d+)", part["stopped"]["reason"]).group(1))
     assert part["trial_steps_trained"] == step * 3 < 3000 * 3
+    parts = train_chunk_alone(Plan.resolve(config))
+    assert parts[0]["trial_steps_trained"] == step * 3  # the first attempt, all three trials to the stop
+    taken = sum(p["trial_steps_trained"] for p in parts)
     result = train(config)
-    assert result["diverged"] and result["cpu_seconds_per_trial_step"] == result["train_cpu_seconds"] / (step * 3)
+    assert result["diverged"] and result["cpu_seconds_per_trial_step"] == result["train_cpu_seconds"] / taken
 
 
 class _Threads(Callback):

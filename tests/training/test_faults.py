@@ -348,6 +348,23 @@ def test_an_unwritable_run_directory_is_refused_before_training(small_fs, capsys
     assert "Read-only file system" in _one_line(capsys.readouterr().err)
 
 
+def test_a_trial_that_diverges_stops_alone_whatever_the_workers():
+    """A diverging trial stops alone: the others run to the end with the numbers they have in any batch, so
+    one, four or eight workers give the same bytes; the stopped trials' scores are NaN and named. (VPG(w)
+    at α = 10 on crawler3, seed 3000: trials 4 and 6 diverge within 20 steps.)"""
+    base = dict(task="crawler3", learner="vpg-w", steps=300, trials=8, seed=3000, hparams={"alpha": 10.0})
+    runs = [runner.train({**base, "workers": w}) for w in (1, 4, 8)]
+    one = runs[0]
+    assert one["diverged"] and one["stopped_trials"] == [4, 6] and "trial 4" in one["stop_reason"]
+    final = np.array(one["final_average_reward_per_trial"])
+    assert np.isnan(final[[4, 6]]).all() and np.isfinite(np.delete(final, [4, 6])).all()
+    for other in runs[1:]:  # eight workers: each trial alone in its own process, the independent computation
+        for key in ("final_average_reward_per_trial", "greedy_average_reward_per_trial", "final_mean_params"):
+            assert np.array_equal(np.array(one[key]), np.array(other[key]), equal_nan=True), key
+        assert np.array_equal(one["curves"]["window_reward"], other["curves"]["window_reward"], equal_nan=True)
+        assert other["stopped_trials"] == [4, 6]
+
+
 # ----------------------------------------------------------------------------- 4. physical validity
 @pytest.mark.parametrize("kp,checkpoint_every", [("3000", 0), ("30", 2)])
 def test_a_robot_that_tumbles_stops_with_exit_3_and_invalid_physics(tmp_path, kp, checkpoint_every):

@@ -182,7 +182,7 @@ def test_force_keeps_the_previous_run_until_the_new_one_has_written_its_config(t
     assert main(["train", "--quiet", "--out", str(out), "--task", "lqr", "--learner", "npg-w", "--steps", "300"]) == 0
     before = {k: v for k, v in _snapshot(out).items() if k != writer_lock.LOCK_FILE}
 
-    def failing_config(path, config):
+    def failing_config(path, config, ran_with=None):
         assert not (path / "result.json").exists() and (path / rundir.STASH / "result.json").exists()
         raise OSError(28, "No space left on device", str(path / "config.json"))
 
