@@ -278,7 +278,7 @@ def train_chunk_alone(plan: Plan, index: int = 0, run_dir: Path | None = None, r
     up to the stop, NaN scores), then the rest."""
     part = train_chunk(plan, index, run_dir, resume, progress)
     parts = []
-    while part["stopped"] and "interrupted" not in part:
+    while "interrupted" not in part and part["stopped"]:
         trials = [int(k) for k in part["trials"]]
         stop = part["stopped"]
         stopped = stop.get("trial") if "invalid_physics" not in stop else stop["invalid_physics"]["trial"]
