@@ -281,6 +281,13 @@ def _survived(row: dict[str, Any], out: Path | None) -> tuple[int, int]:
     return windows, step
 
 
+def _axes(status: dict[str, str], held, centre: dict[str, Any] | None, rounds_left: bool) -> dict[str, str]:
+    """An entry's axes: each tuned one interior / edge (``edge: rounds`` once no round is left) / at a bound,
+    each held one ``held`` (at the around table's value) or ``held: default``."""
+    return {**{k: (v if v != "edge" else ("edge" if rounds_left else "edge: rounds")) for k, v in status.items()},
+            **{k: "held" if k in (centre or {}) else "held: default" for k in held}}
+
+
 def _centre(centres: dict[str, dict[str, dict[str, Any]]] | None, task: str, method: str) -> dict[str, Any] | None:
     """A method's values in an ``around`` table: None without a table (the 3 × 3 grid), {} for a method
     the table leaves out (the reduced grid around its defaults)."""
@@ -312,9 +319,7 @@ def _entry(task: str, method: str, members: list[dict[str, Any]], budget: int, t
         _, status = tuning.extension(method, task, point(best), [point(r) for r in members], centre)
         entry = {"hparams": point(best), f"tuning_{score}_lower_quartile": value,
                  "tuning_final_average_reward": float(best["final_average_reward"]),
-                 "axes": {**{k: (v if v != "edge" else ("edge" if rounds_left else "edge: rounds"))
-                             for k, v in status.items()},
-                          **{k: "held" if k in (centre or {}) else "held: default" for k in held}},
+                 "axes": _axes(status, held, centre, rounds_left),
                  "source": f"npgpe bench --tune: the best lower quartile of the {score} score over "
                            f"{trials} trials, of {len(members)} grid points x {budget} steps on seed {TUNING_SEED}"}
     elif any(r["status"] == "done" for r in members):
@@ -322,14 +327,12 @@ def _entry(task: str, method: str, members: list[dict[str, Any]], budget: int, t
         # would beyond a best point (toward smaller steps, if that is where it lies), and the held-out runs
         # run there (and count as the worst where they diverge again), not at defaults that diverged too
         done = [r for r in members if r["status"] == "done"]
-        best = max(done, key=lambda r: _survived(r, out))
+        survived = {id(r): _survived(r, out) for r in done}
+        best = max(done, key=lambda r: survived[id(r)])
         _, status = tuning.extension(method, task, point(best), [point(r) for r in members], centre)
-        entry = {"hparams": point(best), "all_diverged": True,
-                 "axes": {**{k: (v if v != "edge" else ("edge" if rounds_left else "edge: rounds"))
-                             for k, v in status.items()},
-                          **{k: "held" if k in (centre or {}) else "held: default" for k in held}},
+        entry = {"hparams": point(best), "all_diverged": True, "axes": _axes(status, held, centre, rounds_left),
                  "source": f"npgpe bench --tune: all {len(members)} grid points x {budget} steps on seed "
-                           f"{TUNING_SEED} diverged; the one that ran longest ({_survived(best, out)[1]} steps)"}
+                           f"{TUNING_SEED} diverged; the one that ran longest ({survived[id(best)][1]} steps)"}
     else:
         entry = {"hparams": {}, "source": f"registered defaults: all {len(members)} tuning points failed "
                                           f"(seed {TUNING_SEED})"}
@@ -522,8 +525,8 @@ def _why_stopped(result: dict[str, Any]) -> str:
 def _larger(one: dict[str, Any], other: dict[str, Any], out: Path, key: tuple) -> tuple[dict[str, Any], str]:
     """Of two cells of one method, task and budget (a cell whose runs split and its rerun with more runs,
     ``--split-runs``), the one with more runs, once the first runs of both are checked to be the same; and
-    '' — or, when the rerun stopped early (a trial of a cell that stops stops them all, so its first runs
-    are no longer the first cell's), the first cell and why the rerun stopped."""
+    '' — or, for a rerun written before a trial stopped alone (then one stopping trial stopped them all, so
+    its first runs are no longer the first cell's), the first cell and why the rerun stopped."""
     small, large = sorted((one, other), key=lambda c: len(c["final"]))
     n = len(small["final"])
     same = small["hparams"] == large["hparams"] and all(

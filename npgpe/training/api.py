@@ -58,7 +58,7 @@ def _config_differences(stored: dict[str, Any], given: dict[str, Any], ran_with:
         stored, given = resolved_config(stored), resolved_config(given)  # else their defaults differ anyway
         for key in ("hparams", "task_kwargs"):
             if ran_with and isinstance(ran_with.get(key), dict):
-                stored[key] = ({**ran_with_hparams(given["learner"], ran_with[key])} if key == "hparams"
+                stored[key] = (ran_with_hparams(given["learner"], ran_with[key]) if key == "hparams"
                                else dict(ran_with[key]))
     differ = []
     for key in sorted(set(stored) | set(given)):

@@ -7,7 +7,6 @@ builds one chunk of trials from the plan, runs the loop and scores the result.
 
 from __future__ import annotations
 
-
 import os
 import time
 from dataclasses import dataclass, replace
