@@ -18,7 +18,7 @@ from threadpoolctl import threadpool_limits
 
 from npgpe.algorithms import DivergedError, is_parameter_based
 from npgpe.training.callbacks import Callback, Progress, Recording
-from npgpe.training.checkpoints import Checkpoints
+from npgpe.training.checkpoints import Checkpoints, read_checkpoint
 from npgpe.training.config import Plan, RunConfig
 from npgpe.training.evaluation import final_tail_start, greedy_rollout
 from npgpe.training.normaliser import StateNormaliser
@@ -233,8 +233,8 @@ def train_steps(chunk: Chunk, start: int, callbacks: list[Callback] = (),
                 for callback in callbacks:
                     callback.on_checkpoint(chunk, t + 1)
                 chunk.save(checkpoints, t + 1)
-                if STOP.signum is not None:
-                    raise Interrupted(STOP.signum, t + 1)
+            if STOP.signum is not None:  # without checkpoints too: nothing is kept, the caller says so
+                raise Interrupted(STOP.signum, t + 1)
     finally:
         chunk.last_step = t
 
@@ -256,15 +256,18 @@ def blas_threads() -> int:
 
 def train_chunk(plan: Plan, index: int = 0, run_dir: Path | None = None, resume: bool = False,
                 progress: Callable[[int, float], None] | None = None,
-                callbacks: list[Callback] = ()) -> dict[str, Any]:
+                callbacks: list[Callback] = (), catch_stop: bool | None = None) -> dict[str, Any]:
     """Train the trials of ``plan.chunks[index]``; their curves and final numbers (BLAS held to
     :func:`blas_threads` threads meanwhile).
 
     With a run directory, the finished state is checkpointed too (before the greedy evaluation),
     and a stop signal checkpoints the state after the current step and returns ``"interrupted"``.
+    ``catch_stop`` (default: with a run directory) catches the stop signals in the main process, so that
+    they stop the chunk after its current step; without a run directory nothing is checkpointed then.
     """
     with threadpool_limits(limits=blas_threads(), user_api="blas"):
-        return _train_chunk(plan, index, run_dir, resume, progress, callbacks)
+        return _train_chunk(plan, index, run_dir, resume, progress, callbacks,
+                            run_dir is not None if catch_stop is None else catch_stop)
 
 
 def train_chunk_alone(plan: Plan, index: int = 0, run_dir: Path | None = None, resume: bool = False,
@@ -274,7 +277,9 @@ def train_chunk_alone(plan: Plan, index: int = 0, run_dir: Path | None = None, r
     recording, and end as they would in any batch (trial k's numbers depend on k alone: K trials in one
     learner equal K single-trial learners bit for bit), so a run's numbers do not depend on how its
     trials are split over workers. The chunk's results as parts: each stopped trial's own (its curve
-    up to the stop, NaN scores), then the rest."""
+    up to the stop, NaN scores), then the rest. A stop signal during such a rerun stops it after its
+    current step, and the chunk is "interrupted" at the step its checkpoint holds (0: none), where a
+    resume starts: it meets the same stop and trains the same rerun again."""
     part = train_chunk(plan, index, run_dir, resume, progress)
     parts = []
     while "interrupted" not in part and part["stopped"]:
@@ -286,10 +291,17 @@ def train_chunk_alone(plan: Plan, index: int = 0, run_dir: Path | None = None, r
         parts.append(_rows(part, [trials.index(int(stopped))]))
         rest = replace(plan, chunks=(tuple(k for k in trials if k != int(stopped)),))
         spent = part["train_seconds"]
-        part = train_chunk(rest, 0, None, False, progress)
-        if "interrupted" not in part:
-            part["train_seconds"] += spent  # one after the other, in this process
+        part = train_chunk(rest, 0, None, False, progress, catch_stop=run_dir is not None)
+        if "interrupted" in part:
+            return [{"trials": np.array(plan.chunks[index]), "interrupted": _checkpointed_step(plan, index, run_dir)}]
+        part["train_seconds"] += spent  # one after the other, in this process
     return [*parts, part]
+
+
+def _checkpointed_step(plan: Plan, index: int, run_dir: Path | None) -> int:
+    """The step a chunk's checkpoint holds (0 when it has none)."""
+    path = None if run_dir is None else Checkpoints(plan.config, index, run_dir).path
+    return int(read_checkpoint(path)["step"]) if path is not None and path.exists() else 0
 
 
 def _rows(part: dict[str, Any], rows: list[int]) -> dict[str, Any]:
@@ -299,7 +311,7 @@ def _rows(part: dict[str, Any], rows: list[int]) -> dict[str, Any]:
             for key, value in part.items()}
 
 
-def _train_chunk(plan, index, run_dir, resume, progress, callbacks) -> dict[str, Any]:
+def _train_chunk(plan, index, run_dir, resume, progress, callbacks, catch_stop) -> dict[str, Any]:
     config = plan.config
     chunk = Chunk.build(plan, index)
     checkpoints = Checkpoints(config, index, run_dir) if run_dir is not None else None
@@ -310,7 +322,7 @@ def _train_chunk(plan, index, run_dir, resume, progress, callbacks) -> dict[str,
     if progress is not None:
         callbacks.append(Progress(progress))
 
-    with STOP.catching(checkpoints is not None):
+    with STOP.catching(catch_stop):
         started, cpu_started = time.perf_counter(), time.process_time()
         stopped = _run_steps(chunk, start, callbacks, checkpoints)
         train_seconds = time.perf_counter() - started

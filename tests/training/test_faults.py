@@ -20,7 +20,8 @@ import numpy as np
 import pytest
 
 from npgpe import training as runner
-from npgpe.training import pool
+from npgpe.training import Interrupted, loop, pool
+from npgpe.training.callbacks import Callback
 from npgpe.training import default_hparams
 from npgpe.cli import EXIT_WRITE_FAILED, main
 from test_cli import _assert_same_run  # the learning keys and curves of two runs, compared exactly
@@ -363,6 +364,48 @@ def test_a_trial_that_diverges_stops_alone_whatever_the_workers():
             assert np.array_equal(np.array(one[key]), np.array(other[key]), equal_nan=True), key
         assert np.array_equal(one["curves"]["window_reward"], other["curves"]["window_reward"], equal_nan=True)
         assert other["stopped_trials"] == [4, 6]
+
+
+class _SignalAt(Callback):
+    """Sends this process ``signum`` at step ``at``; the last step it saw."""
+
+    def __init__(self, signum: int, at: int):
+        self.signum, self.at, self.last = signum, at, None
+
+    def on_step(self, chunk, t, s, u, r) -> None:
+        self.last = t
+        if t == self.at:
+            os.kill(os.getpid(), self.signum)
+
+
+def test_a_signal_during_the_rerun_of_a_stopped_trial_stops_it_and_resume_loses_nothing(tmp_path, monkeypatch):
+    """A stop signal while a chunk's other trials train again without the stopped one (which keeps no
+    checkpoints) stops the rerun after its current step; the run is interrupted at the step its checkpoint
+    holds, and --resume from there ends with the uninterrupted run's numbers. (The same diverging run as above:
+    trials 4 and 6 stop within 20 steps, trial 4 after the checkpoint at step 5; the signal comes in the
+    rerun without both.)"""
+    config = dict(task="crawler3", learner="vpg-w", steps=300, trials=8, seed=3000, hparams={"alpha": 10.0},
+                  workers=1, checkpoint_every=5)
+    uninterrupted = runner.train(config)
+    real, calls, signal_at = loop.train_chunk, [], _SignalAt(signal.SIGTERM, 50)
+
+    def second_call_signalled(plan, index=0, run_dir=None, resume=False, progress=None, callbacks=(), catch_stop=None):
+        calls.append(plan.chunks[index])
+        more = [signal_at] if len(calls) == 3 else []  # the last rerun, without trials 4 and 6
+        return real(plan, index, run_dir, resume, progress, [*callbacks, *more], catch_stop)
+
+    monkeypatch.setattr(loop, "train_chunk", second_call_signalled)
+    with pytest.raises(Interrupted) as stop:
+        runner.train(config, tmp_path / "run")
+    monkeypatch.undo()
+    assert {4, 6}.isdisjoint(calls[2]) and signal_at.last == 50  # stopped after the step the signal came in
+    step = _checkpoint_step(tmp_path / "run" / "checkpoints" / "chunk-0.npz")
+    assert stop.value.signum == signal.SIGTERM and stop.value.step == step and 0 < step < 20
+    assert not (tmp_path / "run" / "result.json").exists()
+    resumed = runner.train(config, tmp_path / "run", resume=True)
+    assert resumed["stopped_trials"] == uninterrupted["stopped_trials"] == [4, 6]
+    for key in ("final_average_reward_per_trial", "greedy_average_reward_per_trial", "final_mean_params"):
+        assert np.array_equal(np.array(resumed[key]), np.array(uninterrupted[key]), equal_nan=True), key
 
 
 # ----------------------------------------------------------------------------- 4. physical validity
