@@ -302,21 +302,31 @@ def _greedy_words(task_names: list[str], spec: dict[str, Any]) -> str:
 
 
 def markdown(analysis: dict[str, Any], written: dict[str, Path], doc_dir: Path, label: str = "") -> str:
+    """The report's results section: what ran and how it is scored, each budget's tables and figures, the
+    learning curves and those at equal compute, the tuned hyper-parameters."""
+    lines = ["## Results", ""] + ([f"**{label}**", ""] if label else [])
+    lines += _bench_lines(analysis)
+    lines += _score_lines(analysis, written, doc_dir)
+    lines += _curve_lines(analysis, written, doc_dir)
+    lines += _hparams_lines(analysis)
+    return "\n".join(lines)
+
+
+def _bench_lines(analysis: dict[str, Any]) -> list[str]:
+    """What ran (tasks, methods, budgets, runs, the split reruns, the greedy score, the wall time), the
+    reference levels, and the cells that are not in the tables."""
     spec = analysis["spec"]
-    lines = ["## Results", ""]
-    if label:
-        lines += [f"**{label}**", ""]
     walls = [i["wall_seconds"] for i in spec.get("invocations", [])]
-    lines += [f"Bench: tasks {', '.join(analysis['tasks'])}; methods {', '.join(analysis['methods'])}; "
-              f"budgets {', '.join(map(str, analysis['budgets']))} agent steps; {spec['runs']} runs per method "
-              f"and task (the trials of one cell, held-out seed {spec['seed']}"
-              + (f"; {spec['split_runs']} where a method's runs split, at least {scoring.SPLIT_SHARE:.0%} of them "
-                 f"on each side of the stuck line: {', '.join(spec['split']) or 'none'}"
-                 if spec.get("split_runs") else "") + f"); {_greedy_words(analysis['tasks'], spec)}; wall time of the bench "
-              f"{sum(walls):.0f} s over {len(walls)} invocation(s).", "",
-              "Normalised score = (score − low) / (optimum − low) per task; low = the greedy score of w = 0, "
-              "where every learner starts; optimum = the task's reference:", "",
-              "| task | low (w = 0) | optimum |", "|---|---|---|"]
+    lines = [f"Bench: tasks {', '.join(analysis['tasks'])}; methods {', '.join(analysis['methods'])}; "
+             f"budgets {', '.join(map(str, analysis['budgets']))} agent steps; {spec['runs']} runs per method "
+             f"and task (the trials of one cell, held-out seed {spec['seed']}"
+             + (f"; {spec['split_runs']} where a method's runs split, at least {scoring.SPLIT_SHARE:.0%} of them "
+                f"on each side of the stuck line: {', '.join(spec['split']) or 'none'}"
+                if spec.get("split_runs") else "") + f"); {_greedy_words(analysis['tasks'], spec)}; wall time of the bench "
+             f"{sum(walls):.0f} s over {len(walls)} invocation(s).", "",
+             "Normalised score = (score − low) / (optimum − low) per task; low = the greedy score of w = 0, "
+             "where every learner starts; optimum = the task's reference:", "",
+             "| task | low (w = 0) | optimum |", "|---|---|---|"]
     lines += [f"| {t} | {low:.5g} | {opt:.5g} |" for t, (low, opt) in analysis["levels"].items()]
     lines.append("")
     if spec.get("untuned_tasks"):
@@ -328,6 +338,13 @@ def markdown(analysis: dict[str, Any], written: dict[str, Path], doc_dir: Path, 
     if analysis["split_failed"]:
         lines += ["Reruns with more runs that failed (the tables hold the first cell's runs): "
                   + "; ".join(f"{t}/{m} at {b}: {why}" for t, b, m, why in analysis["split_failed"]), ""]
+    return lines
+
+
+def _score_lines(analysis: dict[str, Any], written: dict[str, Path], doc_dir: Path) -> list[str]:
+    """Per budget and score: the aggregate over the tasks, each task's table, the performance profile and
+    the probability of improvement."""
+    spec, lines = analysis["spec"], []
     episodic = [t for t in analysis["tasks"] if task_registry.get(t).episodic]
     names = {"final": "final average reward of the learning policy (last 10 % of the budget)" + (
                  f"; on {', '.join(episodic)} the mean return of the training episodes that ended there"
@@ -349,6 +366,12 @@ def markdown(analysis: dict[str, Any], written: dict[str, Path], doc_dir: Path, 
         for key in (f"profile {score} {budget}", f"improvement {score} {budget}"):
             if key in written:
                 lines += [f"![{key}]({os.path.relpath(written[key], doc_dir)})", ""]
+    return lines
+
+
+def _curve_lines(analysis: dict[str, Any], written: dict[str, Path], doc_dir: Path) -> list[str]:
+    """The learning curves' figures, then the same at equal compute with each method's CPU time per step."""
+    lines = []
     curves = [k for k in written if k.startswith("curves ")]
     if curves:
         lines += ["### Learning curves", "", "IQM of the normalised window reward over the runs, 95 % "
@@ -367,8 +390,7 @@ def markdown(analysis: dict[str, Any], written: dict[str, Path], doc_dir: Path, 
                          for m in analysis["methods"]]
                 lines.append(f"| {task}, {budget} | " + " | ".join(cells) + " |")
         lines += [""] + [f"![{k}]({os.path.relpath(written[k], doc_dir)})" for k in compute] + [""]
-    lines += _hparams_lines(analysis)
-    return "\n".join(lines)
+    return lines
 
 
 def _hparams_lines(analysis: dict[str, Any]) -> list[str]:
