@@ -50,6 +50,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import statistics
 import sys
 import time
@@ -166,8 +167,10 @@ def _reward_logger(steps: int):
 
 def bench_run(task: str, algorithm: str, k: int, runs: int, steps: int, hparams: dict,
               torch_threads: int = 1, seed_root: int = bench.HELD_OUT_SEED, implementation: str = "sb3") -> dict:
-    """Run k of ``runs`` under the leaderboard's protocol (module docstring): final, greedy, window curve.
-    ``seed_root`` is the bench cell's seed: the held-out seed, or the tuning seed for ``--tune``."""
+    """Run k of ``runs`` under the leaderboard's protocol (module docstring): final, greedy, window curve,
+    the CPU seconds of its training. ``seed_root`` is the bench cell's seed: the held-out seed, or the tuning
+    seed for ``--tune``. A run whose policy turns non-finite (SB3's distributions then refuse it) stops there
+    with NaN scores, as a diverged trial of any method: the report counts it as the worst score."""
     keep_triton_out()  # Mesa's LLVM and triton's in one process segfault (npgpe/integrations/llvm.py)
     import torch
 
@@ -176,24 +179,69 @@ def bench_run(task: str, algorithm: str, k: int, runs: int, steps: int, hparams:
     seed = int(child.generate_state(1)[0] % 2 ** 31)
     cls = algorithm_class(algorithm, implementation)
     env = gym.make(envs.env_id(task), max_episode_steps=steps)
-    started = time.perf_counter()
+    started, cpu_started = time.perf_counter(), time.process_time()
     model = cls("MlpPolicy", env, seed=seed, device="cpu", verbose=0, **hparams)
     log = _reward_logger(steps)
-    model.learn(total_timesteps=steps, callback=log)
-    trained = time.perf_counter() - started
+    stopped = ""
+    try:
+        model.learn(total_timesteps=steps, callback=log)
+    except ValueError as error:
+        if _finite_policy(model):
+            raise
+        stopped = f"run {k}: {algorithm}'s policy turned non-finite at agent step {log.taken} " \
+                  f"({str(error).splitlines()[0][:120]})"
+    trained, train_cpu = time.perf_counter() - started, time.process_time() - cpu_started
     env.close()
-    if log.taken < steps:
+    if not stopped and not np.isfinite(log.rewards).all():
+        stopped = f"run {k}: a non-finite reward"
+    if not stopped and log.taken < steps:
         raise RuntimeError(f"{algorithm} took {log.taken} agent steps, fewer than the budget {steps}")
-    greedy, _ = greedy_rollout(model, task, seed, bench.GREEDY_STEPS,
-                               rngs=trial_generators(seed_root, [k], runs)["eval"])
+    rewards = log.rewards.copy()
+    if stopped:
+        rewards[min(log.taken, steps):] = np.nan
+        greedy = math.nan
+    else:
+        greedy, _ = greedy_rollout(model, task, seed, bench.GREEDY_STEPS,
+                                   rngs=trial_generators(seed_root, [k], runs)["eval"])
     window = max(1, steps // 100)  # the runner's default window
     starts = np.arange(0, steps, window)
     ends = np.minimum(starts + window, steps)
-    curve = np.array([log.rewards[a:b].mean() for a, b in zip(starts, ends)])
+    curve = np.array([rewards[a:b].mean() for a, b in zip(starts, ends)])
     tail = final_tail_start(steps)  # the final average: the last 10 % of the steps, as every method's
-    return {"final": float(log.rewards[tail:].mean()), "greedy": greedy, "curve": curve, "steps": ends,
+    return {"final": float(rewards[tail:].mean()), "greedy": greedy, "curve": curve, "steps": ends,
             "sb3_seed": seed, "agent_steps_taken": int(model.num_timesteps), "train_seconds": trained,
-            "implementation": implementation}
+            "train_cpu_seconds": train_cpu, "implementation": implementation, "stopped": stopped}
+
+
+def _finite_policy(model) -> bool:
+    """Whether every parameter of an SB3 model's policy is finite (True where it cannot tell: SBX)."""
+    parameters = getattr(model.policy, "parameters", None)
+    if not callable(parameters):
+        return True
+    import torch
+
+    return all(bool(torch.isfinite(p).all()) for p in parameters())
+
+
+def kept_run(cell: Path, task: str, algorithm: str, k: int, runs: int, steps: int, hparams: dict,
+             torch_threads: int = 1, seed_root: int = bench.HELD_OUT_SEED, implementation: str = "sb3") -> dict:
+    """:func:`bench_run`, kept in ``cell``/run-K.json as soon as it ends and read back from there when it is
+    the same run (task, algorithm, budget, seed, hyper-parameters, implementation, k: run k depends on k
+    alone), so that an interrupt loses at most the run in progress, not the cell."""
+    key = {"task": task, "algorithm": algorithm, "steps": steps, "seed": seed_root, "hparams": hparams,
+           "implementation": implementation, "k": k}
+    path = cell / f"run-{k}.json"
+    try:
+        stored = json.loads(path.read_text())
+        if stored["key"] == key:
+            run = stored["run"]
+            return {**run, "curve": np.array(run["curve"], dtype=float), "steps": np.array(run["steps"])}
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    run = bench_run(task, algorithm, k, runs, steps, hparams, torch_threads, seed_root, implementation)
+    cell.mkdir(parents=True, exist_ok=True)
+    write_json(path, {"key": key, "run": {**run, "curve": run["curve"].tolist(), "steps": run["steps"].tolist()}})
+    return run
 
 
 def cell_name(task: str, algorithm: str, steps: int, seed_root: int = bench.HELD_OUT_SEED,
@@ -206,21 +254,30 @@ def cell_name(task: str, algorithm: str, steps: int, seed_root: int = bench.HELD
 def write_bench_cell(out: Path, name: str, task: str, algorithm: str, steps: int, runs: list[dict], hparams: dict,
                      seed_root: int, implementation: str = "sb3") -> dict:
     """``out``/cells/NAME/ (curves.npz, then result.json, each written whole: a cell with its result.json
-    has its curves) and its results.csv row."""
+    has its curves; then the runs' own files go) and its results.csv row. ``runs``: run k at index k."""
     cell = out / "cells" / name
     cell.mkdir(parents=True, exist_ok=True)
     final = [r["final"] for r in runs]
     greedy = [r["greedy"] for r in runs]
     method = method_name(algorithm, implementation)
+    stopped = [k for k, r in enumerate(runs) if r.get("stopped")]
+    cpu = [r.get("train_cpu_seconds") for r in runs]
     result = {"task": task, "learner": method, "steps": steps, "trials": len(runs), "seed": seed_root,
               "hparams": hparams, "final_average_reward": float(np.mean(final)),
               "final_average_reward_per_trial": final, "greedy_average_reward": float(np.mean(greedy)),
-              "greedy_average_reward_per_trial": greedy, "greedy_steps": bench.GREEDY_STEPS, "diverged": False,
-              "invalid_physics": None, "sb3_seeds": [r["sb3_seed"] for r in runs],
+              "greedy_average_reward_per_trial": greedy, "greedy_steps": bench.GREEDY_STEPS,
+              "diverged": bool(stopped), "invalid_physics": None, "sb3_seeds": [r["sb3_seed"] for r in runs],
               "agent_steps_taken": [r["agent_steps_taken"] for r in runs],
               "wall_seconds": float(sum(r["train_seconds"] for r in runs)), "implementation": implementation}
+    if stopped:  # as npgpe's result.json names the trials that stopped alone
+        result.update(stopped_trials=stopped, stop_reason=runs[stopped[0]]["stopped"])
+    if all(c is not None for c in cpu):  # the compute axis: runs from before it was measured have none
+        result.update(train_cpu_seconds_per_trial=cpu, train_cpu_seconds=float(sum(cpu)),
+                      cpu_seconds_per_trial_step=float(sum(cpu)) / sum(r["agent_steps_taken"] for r in runs))
     write_curves(cell, {"window_reward": np.array([r["curve"] for r in runs]), "steps": runs[0]["steps"]})
     write_json(cell / RESULT, result)  # last: stored_cell reads a cell as finished by it
+    for kept in cell.glob("run-*.json"):  # kept_run's files: the cell holds them all now
+        kept.unlink()
     record_rows(out, [(name, result)])
     return result
 
@@ -273,8 +330,8 @@ def run_cell(out: Path, task: str, algorithm: str, steps: int, runs: int, hparam
     name = name or cell_name(task, algorithm, steps, seed_root, implementation=implementation)
     result = stored_cell(out, name, runs, hparams, implementation)
     if result is None:
-        trained = [bench_run(task, algorithm, k, runs, steps, hparams, torch_threads, seed_root, implementation)
-                   for k in range(runs)]
+        trained = [kept_run(out / "cells" / name, task, algorithm, k, runs, steps, hparams, torch_threads, seed_root,
+                            implementation) for k in range(runs)]
         result = write_bench_cell(out, name, task, algorithm, steps, trained, hparams, seed_root, implementation)
     else:
         record_rows(out, [(name, result)])  # its row, should an interrupt have come between the two
@@ -300,20 +357,24 @@ def split_cell(out: Path, task: str, algorithm: str, steps: int, result: dict, s
     with np.load(out / "cells" / cell_name(task, algorithm, steps, implementation=implementation) / "curves.npz",
                  allow_pickle=False) as saved:
         curves, windows = saved["window_reward"], saved["steps"]
+    stopped = dict(zip(result.get("stopped_trials", []), [result.get("stop_reason") or "stopped"] * n))
+    cpu = result.get("train_cpu_seconds_per_trial", [None] * n)
     first = [{"final": result["final_average_reward_per_trial"][k], "greedy": result["greedy_average_reward_per_trial"][k],
               "curve": curves[k], "steps": windows, "sb3_seed": result["sb3_seeds"][k],
-              "agent_steps_taken": result["agent_steps_taken"][k], "train_seconds": result["wall_seconds"] / n}
+              "agent_steps_taken": result["agent_steps_taken"][k], "train_seconds": result["wall_seconds"] / n,
+              "train_cpu_seconds": cpu[k], "stopped": stopped.get(k, "")}
              for k in range(n)]
-    more = [bench_run(task, algorithm, k, split_runs, steps, hparams, torch_threads, implementation=implementation)
-            for k in range(n, split_runs)]
+    more = [kept_run(out / "cells" / name, task, algorithm, k, split_runs, steps, hparams, torch_threads,
+                     implementation=implementation) for k in range(n, split_runs)]
     return write_bench_cell(out, name, task, algorithm, steps, first + more, hparams, bench.HELD_OUT_SEED,
                             implementation)
 
 
 def write_bench_spec(out: Path, runs: int, hparams: dict[str, dict[str, dict]], invocations: list,
-                     split_runs: int | None = None, split: list[str] = ()) -> None:
-    """``out``/bench.json, the spec ``npgpe bench --report`` reads; ``hparams[task][algorithm]`` as run, and
-    with ``split_runs`` the cells (``TASK/METHOD at BUDGET``) that ran that many because their runs split."""
+                     split_runs: int | None = None, split: list[str] = (), untuned: list[str] = ()) -> None:
+    """``out``/bench.json, the spec ``npgpe bench --report`` reads; ``hparams[task][algorithm]`` as run, with
+    ``split_runs`` the cells (``TASK/METHOD at BUDGET``) that ran that many because their runs split, and the
+    ``untuned`` tasks, whose cells ran SB3's defaults (the --tuned table had no entry for them)."""
     import csv
 
     with open(out / "results.csv", newline="") as handle:
@@ -327,6 +388,8 @@ def write_bench_spec(out: Path, runs: int, hparams: dict[str, dict[str, dict]], 
             "invocations": invocations}
     if split_runs:
         spec.update(split_runs=split_runs, split=list(split))
+    if untuned:
+        spec["untuned_tasks"] = list(untuned)
     write_json(out / bench.BENCH_FILE, spec)
 
 
@@ -629,10 +692,12 @@ def bench_cells(args, runs: int, tuned, hparams) -> None:
             done.append((task, algorithm, method, point, result))
             _report_cell(task, method, result, args.steps)
     handled = {f"{task}/{method} at {args.steps}" for task, _, method, _, _ in done}
+    untuned = [] if hparams else [t for t in args.tasks if not any(method_name(a, args.implementation) in
+                                                                   tuned.get(t, {}) for a in args.algos)]
     split = [key for key in previous.get("split", []) if key not in handled]
     split_runs = args.split_runs or (previous.get("split_runs") if split else None)
     write_bench_spec(args.bench, runs, used, [*previous.get("invocations", []), {
-        "wall_seconds": time.perf_counter() - started, "tool": "sb3_baselines.py"}], split_runs, split)
+        "wall_seconds": time.perf_counter() - started, "tool": "sb3_baselines.py"}], split_runs, split, untuned)
     for task, algorithm, method, point, result in done:
         larger = split_cell(args.bench, task, algorithm, args.steps, result, args.split_runs, point,
                             args.torch_threads, args.implementation) if args.split_runs else None
@@ -644,7 +709,7 @@ def bench_cells(args, runs: int, tuned, hparams) -> None:
             split.append(f"{task}/{method} at {args.steps}")
             _report_cell(task, method, larger, args.steps)
         write_bench_spec(args.bench, runs, used, [*previous.get("invocations", []), {
-            "wall_seconds": time.perf_counter() - started, "tool": "sb3_baselines.py"}], split_runs, split)
+            "wall_seconds": time.perf_counter() - started, "tool": "sb3_baselines.py"}], split_runs, split, untuned)
 
 
 def _report_cell(task: str, method: str, result: dict, steps: int) -> None:

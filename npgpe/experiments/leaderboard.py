@@ -173,7 +173,7 @@ def _figures(analysis: dict[str, Any], figures: Path, reps: int) -> dict[str, Pa
     for (task, budget), curve in analysis["curves"].items():
         path = figures / f"curves_{task}_{budget}.png"
         written[f"curves {task} {budget}"] = _curves_figure(curve, task, budget, colours, figure_reps, path)
-        if all(v is not None for v in curve["cpu_per_step"].values()):
+        if any(v is not None for v in curve["cpu_per_step"].values()):  # the methods whose runs measured it
             path = figures / f"compute_{task}_{budget}.png"
             written[f"compute {task} {budget}"] = _curves_figure(curve, task, budget, colours, figure_reps, path,
                                                                  compute=True)
@@ -211,9 +211,11 @@ def _curves_figure(curve: dict[str, Any], task: str, budget, colours: dict, reps
     def iqm_per_point(x):  # rliable's aggregate_iqm (trim_mean(·, 0.25) of the flattened runs) per column
         return scipy.stats.trim_mean(x, 0.25, axis=0)
 
-    points, intervals = _estimates(curve["scores"], iqm_per_point, reps, BOOTSTRAP_SEED)
+    scores = {m: v for m, v in curve["scores"].items() if not compute or curve["cpu_per_step"].get(m) is not None}
+    points, intervals = _estimates(scores, iqm_per_point, reps, BOOTSTRAP_SEED)
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    runs = len(next(iter(curve["scores"].values())))
+    counts = sorted({len(v) for v in scores.values()})
+    runs = f"{counts[0]}" if len(counts) == 1 else f"{counts[0]}–{counts[-1]}"  # methods' cells differ in runs
     if compute:
         for method, values in points.items():
             seconds = curve["steps"] * curve["cpu_per_step"][method]
@@ -381,12 +383,14 @@ def _curve_lines(analysis: dict[str, Any], written: dict[str, Path], doc_dir: Pa
     if compute:
         lines += ["### At equal compute", "", "The same curves against the CPU seconds of one run: agent steps × "
                   "the run's CPU seconds per agent step (learner and physics, all trials of its cell averaged; "
-                  "a pause or a busy core does not count). Milliseconds per agent step:", "",
+                  "a pause or a busy core does not count; a method whose runs predate that measure is left out of the "
+                  "figures). Milliseconds per agent step:", "",
                   "| task, budget | " + " | ".join(analysis["methods"]) + " |",
                   "|---|" + "---|" * len(analysis["methods"])]
         for (task, budget), curve in analysis["curves"].items():
             if f"compute {task} {budget}" in written:
-                cells = [f"{curve['cpu_per_step'][m] * 1e3:.3g}" if m in curve["cpu_per_step"] else ""
+                cpu = curve["cpu_per_step"]
+                cells = ["" if m not in cpu else "not measured" if cpu[m] is None else f"{cpu[m] * 1e3:.3g}"
                          for m in analysis["methods"]]
                 lines.append(f"| {task}, {budget} | " + " | ".join(cells) + " |")
         lines += [""] + [f"![{k}]({os.path.relpath(written[k], doc_dir)})" for k in compute] + [""]

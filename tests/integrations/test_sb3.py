@@ -289,6 +289,85 @@ def test_the_split_tables_hold_what_the_cells_now_are(tmp_path, monkeypatch):
     assert rows() == [(name, "2")] and (out / name / "result.json").stat().st_mtime_ns == stamp
 
 
+PPO_SMALL = {"n_steps": 64, "batch_size": 32, "n_epochs": 1}
+
+
+def test_a_run_whose_policy_turns_non_finite_stops_alone_and_counts_as_diverged(tmp_path, monkeypatch):
+    """A PPO run whose policy's weights turn NaN (SB3's Normal then refuses them with a ValueError) stops with
+    NaN scores instead of ending the stage; the cell names it as npgpe names a trial that stopped alone, the
+    other run is the run it is in any cell, and the report counts the stopped run as diverged."""
+    sys.path.insert(0, str(ROOT / "tools"))
+    import sb3_baselines
+    import torch
+    from npgpe.cli import main
+
+    class Broken(stable_baselines3.PPO):  # run 1's weights all NaN before it learns
+        def learn(self, *args, **kwargs):
+            if self.seed == seeds[1]:
+                with torch.no_grad():
+                    for parameter in self.policy.parameters():
+                        parameter.fill_(float("nan"))
+            return super().learn(*args, **kwargs)
+
+    fine = sb3_baselines.run_cell(tmp_path / "fine", "lqr", "ppo", 300, 2, PPO_SMALL, 1)
+    seeds = fine["sb3_seeds"]
+    real = sb3_baselines.algorithm_class
+    monkeypatch.setattr(sb3_baselines, "algorithm_class",
+                        lambda algorithm, implementation="sb3": Broken if algorithm == "ppo" else real(algorithm))
+    out = tmp_path / "sb3"
+    result = sb3_baselines.run_cell(out, "lqr", "ppo", 300, 2, PPO_SMALL, 1)
+    assert result["diverged"] and result["stopped_trials"] == [1] and "non-finite" in result["stop_reason"]
+    assert np.isnan(result["final_average_reward_per_trial"][1]) and np.isnan(result["greedy_average_reward_per_trial"][1])
+    for key in ("final_average_reward_per_trial", "greedy_average_reward_per_trial"):
+        assert result[key][0] == fine[key][0], key
+    sb3_baselines.write_bench_spec(out, 2, {"lqr": {"ppo": PPO_SMALL}}, [])
+    doc = tmp_path / "LEADERBOARD.md"
+    assert main(["bench", "--report", str(out), "--doc", str(doc), "--reps", "20"]) == 0
+    row = next(line for line in doc.read_text().splitlines() if line.startswith("| ppo |"))
+    assert row.split("|")[6].strip() == "1"  # the diverged column
+
+
+def test_an_interrupted_cell_keeps_its_finished_runs_and_measures_its_cpu(tmp_path, monkeypatch):
+    """An interrupt during run 1 of a cell loses that run only: run 0 is kept (cell/run-0.json) and read back,
+    and the cell then equals a cell trained without the interrupt, bit for bit; its result holds the CPU
+    seconds of each run, and the report's "At equal compute" section shows PPO's."""
+    sys.path.insert(0, str(ROOT / "tools"))
+    import sb3_baselines
+    from npgpe.cli import main
+
+    whole = sb3_baselines.run_cell(tmp_path / "whole", "lqr", "ppo", 300, 2, PPO_SMALL, 1)
+    real, trained = sb3_baselines.bench_run, []
+
+    def interrupted_at_run_1(task, algorithm, k, *args, **kwargs):
+        if k == 1 and "interrupt" not in trained:
+            trained.append("interrupt")
+            raise KeyboardInterrupt
+        trained.append(k)
+        return real(task, algorithm, k, *args, **kwargs)
+
+    monkeypatch.setattr(sb3_baselines, "bench_run", interrupted_at_run_1)
+    out = tmp_path / "sb3"
+    name = sb3_baselines.cell_name("lqr", "ppo", 300)
+    with pytest.raises(KeyboardInterrupt):
+        sb3_baselines.run_cell(out, "lqr", "ppo", 300, 2, PPO_SMALL, 1)
+    assert (out / "cells" / name / "run-0.json").is_file() and not (out / "cells" / name / "result.json").exists()
+    result = sb3_baselines.run_cell(out, "lqr", "ppo", 300, 2, PPO_SMALL, 1)
+    assert trained == [0, "interrupt", 1]  # run 0 read back, not trained again
+    for key in ("final_average_reward_per_trial", "greedy_average_reward_per_trial", "sb3_seeds", "agent_steps_taken"):
+        assert result[key] == whole[key], key
+    with np.load(out / "cells" / name / "curves.npz") as a, np.load(tmp_path / "whole" / "cells" / name / "curves.npz") as b:
+        assert np.array_equal(a["window_reward"], b["window_reward"])
+    assert not list((out / "cells" / name).glob("run-*.json"))  # the cell holds them now
+    cpu = result["train_cpu_seconds_per_trial"]
+    assert len(cpu) == 2 and all(c > 0 for c in cpu)
+    assert result["cpu_seconds_per_trial_step"] == pytest.approx(sum(cpu) / sum(result["agent_steps_taken"]))
+    sb3_baselines.write_bench_spec(out, 2, {"lqr": {"ppo": PPO_SMALL}}, [])
+    doc = tmp_path / "LEADERBOARD.md"
+    assert main(["bench", "--report", str(out), "--doc", str(doc), "--reps", "20"]) == 0
+    text = doc.read_text()
+    assert "### At equal compute" in text and f"| lqr, 300 | {result['cpu_seconds_per_trial_step'] * 1e3:.3g} |" in text
+
+
 def test_sb3_learning_rate_tuning_chooses_the_best_cell_and_the_bench_uses_it(tmp_path):
     """--tune: nine learning rates around SB3's 3e-4, each a cell of the tuning seed, then the leaderboard's
     extension rounds toward an edge; the table names the rate whose runs have the best lower quartile of
