@@ -276,7 +276,6 @@ def _entry(task: str, method: str, members: list[dict[str, Any]], budget: int, t
         return {k: v for k, v in json.loads(row["hparams"]).items() if k in swept}
 
     scores = [_row_scores(r, score, out) for r in members]
-    # a trial without a score counts as the worst (tuning.select); a point with none is not a choice
     # a trial without a score (it stopped: it stops alone, its point's other trials keep theirs) counts as
     # the worst (tuning.select); a point is a choice with one trial scored, or, known only by its row's
     # mean, with that mean finite and nothing stopped
