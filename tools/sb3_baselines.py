@@ -192,6 +192,8 @@ def bench_run(task: str, algorithm: str, k: int, runs: int, steps: int, hparams:
                   f"({str(error).splitlines()[0][:120]})"
     trained, train_cpu = time.perf_counter() - started, time.process_time() - cpu_started
     env.close()
+    if not stopped and not _finite_policy(model):  # the update after the last step did it
+        stopped = f"run {k}: {algorithm}'s policy turned non-finite in its last update"
     if not stopped and not np.isfinite(log.rewards).all():
         stopped = f"run {k}: a non-finite reward"
     if not stopped and log.taken < steps:
@@ -208,7 +210,8 @@ def bench_run(task: str, algorithm: str, k: int, runs: int, steps: int, hparams:
     ends = np.minimum(starts + window, steps)
     curve = np.array([rewards[a:b].mean() for a, b in zip(starts, ends)])
     tail = final_tail_start(steps)  # the final average: the last 10 % of the steps, as every method's
-    return {"final": float(rewards[tail:].mean()), "greedy": greedy, "curve": curve, "steps": ends,
+    final = math.nan if stopped else float(rewards[tail:].mean())  # a stopped run has no score, as any method's
+    return {"final": final, "greedy": greedy, "curve": curve, "steps": ends,
             "sb3_seed": seed, "agent_steps_taken": int(model.num_timesteps), "train_seconds": trained,
             "train_cpu_seconds": train_cpu, "implementation": implementation, "stopped": stopped}
 
@@ -371,10 +374,9 @@ def split_cell(out: Path, task: str, algorithm: str, steps: int, result: dict, s
 
 
 def write_bench_spec(out: Path, runs: int, hparams: dict[str, dict[str, dict]], invocations: list,
-                     split_runs: int | None = None, split: list[str] = (), untuned: list[str] = ()) -> None:
-    """``out``/bench.json, the spec ``npgpe bench --report`` reads; ``hparams[task][algorithm]`` as run, with
-    ``split_runs`` the cells (``TASK/METHOD at BUDGET``) that ran that many because their runs split, and the
-    ``untuned`` tasks, whose cells ran SB3's defaults (the --tuned table had no entry for them)."""
+                     split_runs: int | None = None, split: list[str] = ()) -> None:
+    """``out``/bench.json, the spec ``npgpe bench --report`` reads; ``hparams[task][algorithm]`` as run, and
+    with ``split_runs`` the cells (``TASK/METHOD at BUDGET``) that ran that many because their runs split."""
     import csv
 
     with open(out / "results.csv", newline="") as handle:
@@ -388,8 +390,6 @@ def write_bench_spec(out: Path, runs: int, hparams: dict[str, dict[str, dict]], 
             "invocations": invocations}
     if split_runs:
         spec.update(split_runs=split_runs, split=list(split))
-    if untuned:
-        spec["untuned_tasks"] = list(untuned)
     write_json(out / bench.BENCH_FILE, spec)
 
 
@@ -661,6 +661,12 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError as error:
             print(f"error: {str(error).replace('--hparams', '--tuned', 1)}", file=sys.stderr)
             return 2
+        missing = [f"{t}/{method_name(a, args.implementation)}" for t in args.tasks for a in args.algos
+                   if args.tuned is not None and method_name(a, args.implementation) not in tuned.get(t, {})]
+        if missing and "learning_rate" not in hparams:  # a held-out cell would run SB3's default rate unsaid
+            print(f"error: --tuned {args.tuned} has no entry for {', '.join(missing)} (tune it, or give "
+                  f"--hparams learning_rate=...)", file=sys.stderr)
+            return 2
         args.bench.mkdir(parents=True, exist_ok=True)
         try:
             with writer_lock.held(args.bench):  # one writer, as for npgpe bench's directories
@@ -692,12 +698,10 @@ def bench_cells(args, runs: int, tuned, hparams) -> None:
             done.append((task, algorithm, method, point, result))
             _report_cell(task, method, result, args.steps)
     handled = {f"{task}/{method} at {args.steps}" for task, _, method, _, _ in done}
-    untuned = [] if hparams else [t for t in args.tasks if not any(method_name(a, args.implementation) in
-                                                                   tuned.get(t, {}) for a in args.algos)]
     split = [key for key in previous.get("split", []) if key not in handled]
     split_runs = args.split_runs or (previous.get("split_runs") if split else None)
     write_bench_spec(args.bench, runs, used, [*previous.get("invocations", []), {
-        "wall_seconds": time.perf_counter() - started, "tool": "sb3_baselines.py"}], split_runs, split, untuned)
+        "wall_seconds": time.perf_counter() - started, "tool": "sb3_baselines.py"}], split_runs, split)
     for task, algorithm, method, point, result in done:
         larger = split_cell(args.bench, task, algorithm, args.steps, result, args.split_runs, point,
                             args.torch_threads, args.implementation) if args.split_runs else None
@@ -709,7 +713,7 @@ def bench_cells(args, runs: int, tuned, hparams) -> None:
             split.append(f"{task}/{method} at {args.steps}")
             _report_cell(task, method, larger, args.steps)
         write_bench_spec(args.bench, runs, used, [*previous.get("invocations", []), {
-            "wall_seconds": time.perf_counter() - started, "tool": "sb3_baselines.py"}], split_runs, split, untuned)
+            "wall_seconds": time.perf_counter() - started, "tool": "sb3_baselines.py"}], split_runs, split)
 
 
 def _report_cell(task: str, method: str, result: dict, steps: int) -> None:

@@ -127,8 +127,12 @@ def run(args) -> int:
         return EXIT_WORKER_DIED
     except Interrupted as stop:
         bar = _close(bar)
-        print(f"{out}: {stop}; checkpoint in {out / 'checkpoints'}, continue with the same arguments and --resume",
-              file=sys.stderr)
+        if stop.step == 0:  # stopped while a stopped trial's others trained again, before any checkpoint
+            print(f"{out}: {stop}; no checkpoint was written (--checkpoint-every), so the run starts over: run the "
+                  f"same arguments again with --force", file=sys.stderr)
+        else:
+            print(f"{out}: {stop}; checkpoint in {out / 'checkpoints'}, continue with the same arguments and "
+                  f"--resume", file=sys.stderr)
         return 128 + stop.signum
     finally:
         _close(bar)

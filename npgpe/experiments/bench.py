@@ -38,9 +38,10 @@ import numpy as np
 
 import tasks as task_registry
 from npgpe.experiments import sweep, tuning
-from npgpe.experiments.scoring import (BENCH_FILE, GREEDY_STEPS, HELD_OUT_SEED, SCORES, SPLIT_SHARE, STUCK,
-                                       TUNING_SEED, greedy_steps, normalised, read_bench, read_spec,
-                                       reference_levels, splits)
+# the scoring protocol (its constants are read there: STUCK and SPLIT_SHARE live in scoring alone)
+from npgpe.experiments.scoring import (BENCH_FILE, GREEDY_STEPS, HELD_OUT_SEED, SCORES, TUNING_SEED,
+                                       greedy_steps, normalised, read_bench, read_spec, reference_levels,
+                                       splits)
 from npgpe.training import writer_lock
 
 #: Registered learners that are variants built for one study (docs/VARIANTS.md), not a method a user
@@ -405,7 +406,7 @@ def format_choice(table: dict[str, Any]) -> str:
 
 
 __all__ = ["BENCH_FILE", "EPISODE_LENGTHS", "GREEDY_STEPS", "HELD_OUT_SEED", "REFERENCE_METHOD", "SCORES",
-           "SPLIT_SHARE", "STD_FACTORS", "STEP_FACTORS", "STUCK", "STUDY_VARIANTS", "TUNED_STEP", "TUNING_SEED",
+           "STD_FACTORS", "STEP_FACTORS", "STUDY_VARIANTS", "TUNED_STEP", "TUNING_SEED",
            "all_methods", "cell_key", "cells", "choose", "load_hparams", "normalised", "parse_budgets",
            "parse_methods", "read_bench", "reference_levels", "run_bench", "splits", "tune", "tune_cells",
            "tuning_grid", "tuning_score"]

@@ -136,7 +136,8 @@ def _why_stopped(result: dict[str, Any]) -> str:
     if result.get("invalid_physics"):
         where = result["invalid_physics"]
         return f"invalid physics in trial {where.get('trial')} at step {where.get('step')}"
-    return str(result.get("reason") or "a trial diverged") if result.get("diverged") else ""
+    why = result.get("stop_reason") or result.get("reason")  # result.json's key; "reason" before it was renamed
+    return str(why or "a trial diverged") if result.get("diverged") else ""
 
 
 def _larger(one: dict[str, Any], other: dict[str, Any], out: Path, key: tuple) -> tuple[dict[str, Any], str]:

@@ -126,6 +126,7 @@ def train_all(plan: Plan | RunConfig, run_dir: Path | None = None, resume: bool 
         parts = [part for chunk in chunks for part in chunk]  # each chunk's parts: its stopped trials, the rest
     interrupted = [int(p["interrupted"]) for p in parts if "interrupted" in p]
     if interrupted or signum is not None:
+        STOP.signum = None  # the exception carries it: a later run in this process (or train_steps) starts clean
         raise Interrupted(signum or signal.SIGINT, min(interrupted or [config.steps]))
     wall = time.perf_counter() - started
 

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from npgpe.experiments import bench, leaderboard
+from npgpe.experiments import bench, leaderboard, scoring
 from npgpe.training import train
 from npgpe.cli import main
 from test_cli import assert_refused
@@ -379,8 +379,8 @@ def test_the_aggregate_covers_the_tasks_run_at_its_budget_and_names_the_methods_
 
 
 def test_runs_split_when_a_tenth_or_more_lie_on_each_side_of_the_stuck_line():
-    line = bench.STUCK
-    assert bench.STUCK == 0.05 and bench.SPLIT_SHARE == 0.1
+    line = scoring.STUCK
+    assert scoring.STUCK == 0.05 and scoring.SPLIT_SHARE == 0.1
     for stuck, of, split in ((2, 20, True), (18, 20, True), (1, 20, False), (19, 20, False), (0, 20, False),
                              (20, 20, False), (1, 5, True), (5, 50, True), (4, 50, False)):
         final = np.r_[np.full(stuck, line - 1e-9), np.full(of - stuck, line)]  # the line itself is not stuck
@@ -401,8 +401,8 @@ def test_a_cell_whose_runs_split_gets_more_runs_and_the_report_reads_them(local_
     line = float(np.median(first["npg-w"]))  # two of its four runs below, two above
     expected = sorted(m for m, x in first.items() if 2 <= np.sum(x < line) <= 2)  # 25 % each side, by hand
     assert "npg-w" in expected
-    monkeypatch.setattr(bench, "STUCK", line)
-    monkeypatch.setattr(bench, "SPLIT_SHARE", 0.5)
+    monkeypatch.setattr(scoring, "STUCK", line)
+    monkeypatch.setattr(scoring, "SPLIT_SHARE", 0.5)
     capsys.readouterr()
     assert main([*ARGV, "--out", str(out), "--split-runs", "6"]) == 0
     rows = _rows(out)

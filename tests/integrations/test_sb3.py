@@ -292,22 +292,31 @@ def test_the_split_tables_hold_what_the_cells_now_are(tmp_path, monkeypatch):
 PPO_SMALL = {"n_steps": 64, "batch_size": 32, "n_epochs": 1}
 
 
-def test_a_run_whose_policy_turns_non_finite_stops_alone_and_counts_as_diverged(tmp_path, monkeypatch):
-    """A PPO run whose policy's weights turn NaN (SB3's Normal then refuses them with a ValueError) stops with
-    NaN scores instead of ending the stage; the cell names it as npgpe names a trial that stopped alone, the
-    other run is the run it is in any cell, and the report counts the stopped run as diverged."""
+@pytest.mark.parametrize("when", ["before", "after"])
+def test_a_run_whose_policy_turns_non_finite_stops_alone_and_counts_as_diverged(tmp_path, monkeypatch, when):
+    """A PPO run whose policy's weights turn NaN, before it learns (SB3's Normal then refuses them with a
+    ValueError) or in its last update, stops with NaN scores instead of ending the stage; the cell names it as
+    npgpe names a trial that stopped alone, the other run is the run it is in any cell, and the report counts
+    the stopped run as diverged."""
     sys.path.insert(0, str(ROOT / "tools"))
     import sb3_baselines
     import torch
     from npgpe.cli import main
 
-    class Broken(stable_baselines3.PPO):  # run 1's weights all NaN before it learns
-        def learn(self, *args, **kwargs):
+    class Broken(stable_baselines3.PPO):  # run 1's weights all NaN, before or after it learns
+        def _break(self):
             if self.seed == seeds[1]:
                 with torch.no_grad():
                     for parameter in self.policy.parameters():
                         parameter.fill_(float("nan"))
-            return super().learn(*args, **kwargs)
+
+        def learn(self, *args, **kwargs):
+            if when == "before":
+                self._break()
+            learnt = super().learn(*args, **kwargs)
+            if when == "after":
+                self._break()
+            return learnt
 
     fine = sb3_baselines.run_cell(tmp_path / "fine", "lqr", "ppo", 300, 2, PPO_SMALL, 1)
     seeds = fine["sb3_seeds"]
@@ -325,6 +334,16 @@ def test_a_run_whose_policy_turns_non_finite_stops_alone_and_counts_as_diverged(
     assert main(["bench", "--report", str(out), "--doc", str(doc), "--reps", "20"]) == 0
     row = next(line for line in doc.read_text().splitlines() if line.startswith("| ppo |"))
     assert row.split("|")[6].strip() == "1"  # the diverged column
+
+
+def test_a_tuned_table_without_the_cell_is_refused(tmp_path):
+    """--bench --tuned TABLE where TABLE has no entry for a task's algorithm: one line and exit 2, before any
+    cell runs SB3's default rate unsaid."""
+    table = tmp_path / "hparams.json"
+    table.write_text(json.dumps({"tasks": {"crawler": {"ppo": {"hparams": {"learning_rate": 1e-3}}}}}))
+    done = _bench_tool(tmp_path / "sb3", "--tuned", str(table))
+    assert done.returncode == 2 and "lqr/ppo" in done.stderr and done.stderr.count("\n") == 1, done.stderr
+    assert not (tmp_path / "sb3" / "cells").exists()
 
 
 def test_an_interrupted_cell_keeps_its_finished_runs_and_measures_its_cpu(tmp_path, monkeypatch):

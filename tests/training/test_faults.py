@@ -367,9 +367,9 @@ def test_a_trial_that_diverges_stops_alone_whatever_the_workers():
 
 
 class _SignalAt(Callback):
-    """Sends this process ``signum`` at step ``at``; the last step it saw."""
+    """Sends this process ``signum`` at step ``at`` (None: as the chunk ends); the last step it saw."""
 
-    def __init__(self, signum: int, at: int):
+    def __init__(self, signum: int, at: int | None):
         self.signum, self.at, self.last = signum, at, None
 
     def on_step(self, chunk, t, s, u, r) -> None:
@@ -377,28 +377,36 @@ class _SignalAt(Callback):
         if t == self.at:
             os.kill(os.getpid(), self.signum)
 
+    def on_end(self, chunk) -> None:
+        if self.at is None:
+            os.kill(os.getpid(), self.signum)
 
-def test_a_signal_during_the_rerun_of_a_stopped_trial_stops_it_and_resume_loses_nothing(tmp_path, monkeypatch):
+
+@pytest.mark.parametrize("call,at", [(3, 50), (1, None)], ids=["in-the-last-rerun", "as-the-first-attempt-ends"])
+def test_a_signal_during_the_rerun_of_a_stopped_trial_stops_it_and_resume_loses_nothing(tmp_path, monkeypatch,
+                                                                                         call, at):
     """A stop signal while a chunk's other trials train again without the stopped one (which keeps no
-    checkpoints) stops the rerun after its current step; the run is interrupted at the step its checkpoint
-    holds, and --resume from there ends with the uninterrupted run's numbers. (The same diverging run as above:
-    trials 4 and 6 stop within 20 steps, trial 4 after the checkpoint at step 5; the signal comes in the
-    rerun without both.)"""
+    checkpoints), or as the attempt that stopped ends, stops the run before the rerun goes on; the run is
+    interrupted at the step its checkpoint holds, and --resume from there ends with the uninterrupted run's
+    numbers. (The same diverging run as above: trials 4 and 6 stop within 20 steps, trial 4 after the
+    checkpoint at step 5; the last rerun is without both.)"""
     config = dict(task="crawler3", learner="vpg-w", steps=300, trials=8, seed=3000, hparams={"alpha": 10.0},
                   workers=1, checkpoint_every=5)
     uninterrupted = runner.train(config)
-    real, calls, signal_at = loop.train_chunk, [], _SignalAt(signal.SIGTERM, 50)
+    real, calls, signal_at = loop.train_chunk, [], _SignalAt(signal.SIGTERM, at)
 
-    def second_call_signalled(plan, index=0, run_dir=None, resume=False, progress=None, callbacks=(), catch_stop=None):
+    def signalled(plan, index=0, run_dir=None, resume=False, progress=None, callbacks=(), catch_stop=None):
         calls.append(plan.chunks[index])
-        more = [signal_at] if len(calls) == 3 else []  # the last rerun, without trials 4 and 6
+        more = [signal_at] if len(calls) == call else []
         return real(plan, index, run_dir, resume, progress, [*callbacks, *more], catch_stop)
 
-    monkeypatch.setattr(loop, "train_chunk", second_call_signalled)
+    monkeypatch.setattr(loop, "train_chunk", signalled)
     with pytest.raises(Interrupted) as stop:
         runner.train(config, tmp_path / "run")
     monkeypatch.undo()
-    assert {4, 6}.isdisjoint(calls[2]) and signal_at.last == 50  # stopped after the step the signal came in
+    assert len(calls) == call and loop.STOP.signum is None  # nothing trained after the signal; no stale flag
+    if at is not None:
+        assert {4, 6}.isdisjoint(calls[2]) and signal_at.last == at  # stopped after the step the signal came in
     step = _checkpoint_step(tmp_path / "run" / "checkpoints" / "chunk-0.npz")
     assert stop.value.signum == signal.SIGTERM and stop.value.step == step and 0 < step < 20
     assert not (tmp_path / "run" / "result.json").exists()
@@ -406,6 +414,23 @@ def test_a_signal_during_the_rerun_of_a_stopped_trial_stops_it_and_resume_loses_
     assert resumed["stopped_trials"] == uninterrupted["stopped_trials"] == [4, 6]
     for key in ("final_average_reward_per_trial", "greedy_average_reward_per_trial", "final_mean_params"):
         assert np.array_equal(np.array(resumed[key]), np.array(uninterrupted[key]), equal_nan=True), key
+
+
+def test_a_signal_during_a_rerun_without_checkpoints_says_the_run_starts_over(tmp_path, monkeypatch, capsys):
+    """Without --checkpoint-every there is no checkpoint to resume from when the stop comes in a rerun: the
+    line says so (exit 128 + signal) instead of offering a --resume that would be refused."""
+    real, calls = loop.train_chunk, []
+
+    def signalled(plan, index=0, run_dir=None, resume=False, progress=None, callbacks=(), catch_stop=None):
+        calls.append(plan.chunks[index])
+        more = [_SignalAt(signal.SIGTERM, 50)] if len(calls) == 3 else []
+        return real(plan, index, run_dir, resume, progress, [*callbacks, *more], catch_stop)
+
+    monkeypatch.setattr(loop, "train_chunk", signalled)
+    code = main(["train", "--task", "crawler3", "--learner", "vpg-w", "--steps", "300", "--trials", "8", "--seed",
+                 "3000", "--set", "alpha=10", "--workers", "1", "--quiet", "--out", str(tmp_path / "run")])
+    line = _one_line(capsys.readouterr().err)
+    assert code == 128 + signal.SIGTERM and "no checkpoint was written" in line and "--resume" not in line
 
 
 # ----------------------------------------------------------------------------- 4. physical validity
