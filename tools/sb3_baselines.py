@@ -274,9 +274,10 @@ def write_bench_cell(out: Path, name: str, task: str, algorithm: str, steps: int
               "wall_seconds": float(sum(r["train_seconds"] for r in runs)), "implementation": implementation}
     if stopped:  # as npgpe's result.json names the trials that stopped alone
         result.update(stopped_trials=stopped, stop_reason=runs[stopped[0]]["stopped"])
+    taken = sum(r["agent_steps_taken"] for r in runs)
     if all(c is not None for c in cpu):  # the compute axis: runs from before it was measured have none
         result.update(train_cpu_seconds_per_trial=cpu, train_cpu_seconds=float(sum(cpu)),
-                      cpu_seconds_per_trial_step=float(sum(cpu)) / sum(r["agent_steps_taken"] for r in runs))
+                      cpu_seconds_per_trial_step=float(sum(cpu)) / taken if taken else None)
     write_curves(cell, {"window_reward": np.array([r["curve"] for r in runs]), "steps": runs[0]["steps"]})
     write_json(cell / RESULT, result)  # last: stored_cell reads a cell as finished by it
     for kept in cell.glob("run-*.json"):  # kept_run's files: the cell holds them all now
@@ -454,8 +455,13 @@ def tune(out: Path, task_names: list[str], algorithms: list[str], steps: int, ru
                     run(rate)
             for round_ in range(tuning.ROUNDS + 1):  # npgpe bench --tune's extension, on this one axis
                 rates = list(results)
-                points = [{"scores": results[r]["final_average_reward_per_trial"], "eligible": True} for r in rates]
-                best = rates[tuning.select(points)]
+                # a point is a choice with one run scored; where every run of every point stopped (NaN), the
+                # smallest rate, and the rounds look below it, as npgpe bench --tune looks beyond the longest run
+                points = [{"scores": results[r]["final_average_reward_per_trial"],
+                           "eligible": bool(np.isfinite(results[r]["final_average_reward_per_trial"]).any())}
+                          for r in rates]
+                chosen = tuning.select(points)
+                best = min(rates) if chosen is None else rates[chosen]
                 missing, status = tuning.extend([axis], {"learning_rate": best},
                                                 [{"learning_rate": r} for r in rates])
                 if not missing or round_ == tuning.ROUNDS:
@@ -465,7 +471,9 @@ def tune(out: Path, task_names: list[str], algorithms: list[str], steps: int, ru
             state = "edge: rounds" if status["learning_rate"] == "edge" else status["learning_rate"]
             table.setdefault(task, {})[method_name(algorithm, implementation)] = {
                 "hparams": {**hparams, "learning_rate": best},
-                "tuning_final_lower_quartile": tuning.lower_quartiles(points)[rates.index(best)],
+                "tuning_final_lower_quartile": (None if chosen is None
+                                                else tuning.lower_quartiles(points)[rates.index(best)]),
+                **({"all_diverged": True} if chosen is None else {}),
                 "tuning_final_average_reward": results[best]["final_average_reward"],
                 "axes": {"learning_rate": state},
                 "source": f"tools/sb3_baselines.py --tune"

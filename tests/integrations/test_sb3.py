@@ -336,6 +336,31 @@ def test_a_run_whose_policy_turns_non_finite_stops_alone_and_counts_as_diverged(
     assert row.split("|")[6].strip() == "1"  # the diverged column
 
 
+def test_a_tuning_whose_every_run_stops_takes_the_smallest_rate_and_says_so(tmp_path, monkeypatch):
+    """Where every run of every learning rate stops (a policy NaN from the start), no point is a choice by
+    its scores: the table takes the smallest rate, the extension rounds look below it, and the entry says
+    all_diverged, as npgpe bench --tune's does."""
+    sys.path.insert(0, str(ROOT / "tools"))
+    import sb3_baselines
+    import torch
+    from npgpe.experiments import tuning
+
+    class Broken(stable_baselines3.PPO):
+        def learn(self, *args, **kwargs):
+            with torch.no_grad():
+                for parameter in self.policy.parameters():
+                    parameter.fill_(float("nan"))
+            return super().learn(*args, **kwargs)
+
+    monkeypatch.setattr(sb3_baselines, "algorithm_class", lambda algorithm, implementation="sb3": Broken)
+    doc = sb3_baselines.tune(tmp_path / "tune", ["lqr"], ["ppo"], 300, 2, PPO_SMALL, 1, reduced=True)
+    entry = doc["tasks"]["lqr"]["ppo"]
+    rates = sorted(float(r) for r in entry["grid"])
+    assert len(rates) == 3 + tuning.ROUNDS and entry["hparams"]["learning_rate"] == rates[0] < 9.49e-5
+    assert entry["all_diverged"] is True and entry["tuning_final_lower_quartile"] is None
+    assert entry["axes"]["learning_rate"] == "edge: rounds"
+
+
 def test_a_tuned_table_without_the_cell_is_refused(tmp_path):
     """--bench --tuned TABLE where TABLE has no entry for a task's algorithm: one line and exit 2, before any
     cell runs SB3's default rate unsaid."""
