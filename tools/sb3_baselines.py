@@ -361,12 +361,12 @@ def split_cell(out: Path, task: str, algorithm: str, steps: int, result: dict, s
     with np.load(out / "cells" / cell_name(task, algorithm, steps, implementation=implementation) / "curves.npz",
                  allow_pickle=False) as saved:
         curves, windows = saved["window_reward"], saved["steps"]
-    stopped = dict(zip(result.get("stopped_trials", []), [result.get("stop_reason") or "stopped"] * n))
+    stopped, why = set(result.get("stopped_trials", [])), result.get("stop_reason") or "stopped"
     cpu = result.get("train_cpu_seconds_per_trial", [None] * n)
     first = [{"final": result["final_average_reward_per_trial"][k], "greedy": result["greedy_average_reward_per_trial"][k],
               "curve": curves[k], "steps": windows, "sb3_seed": result["sb3_seeds"][k],
               "agent_steps_taken": result["agent_steps_taken"][k], "train_seconds": result["wall_seconds"] / n,
-              "train_cpu_seconds": cpu[k], "stopped": stopped.get(k, "")}
+              "train_cpu_seconds": cpu[k], "stopped": why if k in stopped else ""}
              for k in range(n)]
     more = [kept_run(out / "cells" / name, task, algorithm, k, split_runs, steps, hparams, torch_threads,
                      implementation=implementation) for k in range(n, split_runs)]
@@ -471,8 +471,7 @@ def tune(out: Path, task_names: list[str], algorithms: list[str], steps: int, ru
             state = "edge: rounds" if status["learning_rate"] == "edge" else status["learning_rate"]
             table.setdefault(task, {})[method_name(algorithm, implementation)] = {
                 "hparams": {**hparams, "learning_rate": best},
-                "tuning_final_lower_quartile": (None if chosen is None
-                                                else tuning.lower_quartiles(points)[rates.index(best)]),
+                "tuning_final_lower_quartile": None if chosen is None else tuning.lower_quartiles(points)[chosen],
                 **({"all_diverged": True} if chosen is None else {}),
                 "tuning_final_average_reward": results[best]["final_average_reward"],
                 "axes": {"learning_rate": state},

@@ -291,9 +291,8 @@ def train_chunk_alone(plan: Plan, index: int = 0, run_dir: Path | None = None, r
         parts.append(_rows(part, [trials.index(int(stopped))]))
         rest = replace(plan, chunks=(tuple(k for k in trials if k != int(stopped)),))
         spent = part["train_seconds"]
-        # a stop that came as the last one ended (the next catching would forget it), or during this one
-        part = part if STOP.signum is not None else train_chunk(rest, 0, None, False, progress,
-                                                               catch_stop=run_dir is not None)
+        if STOP.signum is None:  # else a stop came as the last one ended (the next catching would forget it)
+            part = train_chunk(rest, 0, None, False, progress, catch_stop=run_dir is not None)
         if STOP.signum is not None or "interrupted" in part:
             return [{"trials": np.array(plan.chunks[index]), "interrupted": _checkpointed_step(plan, index, run_dir)}]
         part["train_seconds"] += spent  # one after the other, in this process
