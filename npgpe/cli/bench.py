@@ -41,6 +41,22 @@ def add_parser(commands) -> None:
     parser.add_argument("--label", default="", help="with --report: a line shown above the results")
 
 
+def _report(args) -> int:
+    """``--report``: the leaderboard of finished benches, into ``--doc`` and ``--figures``."""
+    from npgpe.experiments import leaderboard
+
+    try:
+        written = leaderboard.report(args.report, doc=args.doc, figures=args.figures, reps=args.reps,
+                                     label=args.label)
+    except ValueError as error:
+        raise UsageError(f"bench: {error}") from None
+    except OSError as error:
+        print(f"error: bench: cannot write {error.filename}: {error.strerror or error}", file=sys.stderr)
+        return EXIT_WRITE_FAILED
+    print(f"bench: report in {written['doc']}, {len(written['figures'])} figures", file=sys.stderr)
+    return 0
+
+
 def run(args) -> int:
     import signal
 
@@ -54,18 +70,7 @@ def run(args) -> int:
     if args.report is not None:
         if run_flags or args.tune:
             raise UsageError(f"bench: --report reads a finished bench; drop {', '.join(run_flags or ['--tune'])}")
-        from npgpe.experiments import leaderboard
-
-        try:
-            written = leaderboard.report(args.report, doc=args.doc, figures=args.figures, reps=args.reps,
-                                         label=args.label)
-        except ValueError as error:
-            raise UsageError(f"bench: {error}") from None
-        except OSError as error:
-            print(f"error: bench: cannot write {error.filename}: {error.strerror or error}", file=sys.stderr)
-            return EXIT_WRITE_FAILED
-        print(f"bench: report in {written['doc']}, {len(written['figures'])} figures", file=sys.stderr)
-        return 0
+        return _report(args)
     report_flags = [flag for flag, value in (("--doc", args.doc), ("--figures", args.figures),
                                              ("--label", args.label or None)) if value is not None]
     if report_flags:

@@ -109,53 +109,61 @@ def analyse(out: str | os.PathLike, reps: int = 2000) -> dict[str, Any]:
         # the tasks run at this budget: one with no cell here neither gets a table nor blocks the aggregate
         budget_tasks = [t for t in task_names if any((t, budget, m) in found for m in methods)]
         for score in scoring.SCORES:
-            per_task, matrices, flags = {}, {}, {}
-            for task in budget_tasks:
-                low, optimum = levels[task]
-                scores = {m: scoring.normalised(found[(task, budget, m)][score], low, optimum)[:, None]
-                          for m in methods if (task, budget, m) in found}
-                # per run: diverged (no finite score), stuck (below the line; a diverged run counts, at −1)
-                marks = {m: (~np.isfinite(found[(task, budget, m)][score]), scores[m][:, 0] < scoring.STUCK)
-                         for m in scores}
-                per_task[task] = {"interval": _interval(scores, reps, BOOTSTRAP_SEED),
-                                  "improvement": _improvement(scores, reps, BOOTSTRAP_SEED),
-                                  "diverged": {m: int(d.sum()) for m, (d, _) in marks.items()},
-                                  "stuck": {m: int(x.sum()) for m, (_, x) in marks.items()},
-                                  "runs": {m: len(scores[m]) for m in scores}}
-                for m, column in scores.items():
-                    matrices.setdefault(m, []).append(column)
-                    flags.setdefault(m, []).append(marks[m])
-            # the aggregate's (runs, tasks) matrix: a task where the method ran more runs (its runs split,
-            # --split-runs) gives its first ones, the runs of the other tasks' cells
-            shortest = {m: min(len(column) for column in c) for m, c in matrices.items()}
-            complete = {m: np.hstack([column[:shortest[m]] for column in c]) for m, c in matrices.items()
-                        if len(c) == len(budget_tasks)}
-            overall = None
-            if len(budget_tasks) > 1 and complete:
-                overall = {"interval": _interval(complete, reps, BOOTSTRAP_SEED),
-                           "improvement": _improvement(complete, reps, BOOTSTRAP_SEED),
-                           "runs": {m: f"{c.shape[0]} × {c.shape[1]} tasks"
-                                       + (" (the first of each)" if any(len(col) > c.shape[0] for col in matrices[m])
-                                          else "") for m, c in complete.items()},
-                           # counted over the runs the aggregate holds (each task's first ones)
-                           "diverged": {m: int(sum(d[:shortest[m]].sum() for d, _ in flags[m])) for m in complete},
-                           "stuck": {m: int(sum(x[:shortest[m]].sum() for _, x in flags[m])) for m in complete}}
-            analysis["results"][(budget, score)] = {"per_task": per_task, "overall": overall,
-                                                    "all_runs": complete if complete else None,
-                                                    "tasks": budget_tasks,
-                                                    "partial": [m for m in matrices if m not in complete]}
+            cells = {task: {m: found[(task, budget, m)] for m in methods if (task, budget, m) in found}
+                     for task in budget_tasks}
+            analysis["results"][(budget, score)] = _budget_results(cells, score, levels, reps)
         for task in budget_tasks:
-            low, optimum = levels[task]
             runs = {m: found[(task, budget, m)] for m in methods if (task, budget, m) in found}
-            if not runs:
-                continue
-            steps = next(iter(runs.values()))["steps"]
-            picks = np.unique(np.linspace(0, len(steps) - 1, min(CURVE_POINTS, len(steps))).round().astype(int))
-            analysis["curves"][(task, budget)] = {
-                "steps": steps[picks],
-                "scores": {m: scoring.normalised(r["curve"][:, picks], low, optimum) for m, r in runs.items()},
-                "cpu_per_step": {m: r.get("cpu_per_step") for m, r in runs.items()}}
+            if runs:
+                analysis["curves"][(task, budget)] = _curves(runs, levels[task])
     return analysis
+
+
+def _budget_results(cells: dict[str, dict[str, Any]], score: str, levels, reps: int) -> dict[str, Any]:
+    """One budget and score: each task's intervals, improvement probabilities and counts, then the
+    aggregate over the tasks of the methods that ran them all. ``cells``: task → method → read-back cell."""
+    per_task, matrices, flags = {}, {}, {}
+    for task, by_method in cells.items():
+        low, optimum = levels[task]
+        scores = {m: scoring.normalised(cell[score], low, optimum)[:, None] for m, cell in by_method.items()}
+        # per run: diverged (no finite score), stuck (below the line; a diverged run counts, at −1)
+        marks = {m: (~np.isfinite(by_method[m][score]), scores[m][:, 0] < scoring.STUCK) for m in scores}
+        per_task[task] = {"interval": _interval(scores, reps, BOOTSTRAP_SEED),
+                          "improvement": _improvement(scores, reps, BOOTSTRAP_SEED),
+                          "diverged": {m: int(d.sum()) for m, (d, _) in marks.items()},
+                          "stuck": {m: int(x.sum()) for m, (_, x) in marks.items()},
+                          "runs": {m: len(scores[m]) for m in scores}}
+        for m, column in scores.items():
+            matrices.setdefault(m, []).append(column)
+            flags.setdefault(m, []).append(marks[m])
+    # the aggregate's (runs, tasks) matrix: a task where the method ran more runs (its runs split,
+    # --split-runs) gives its first ones, the runs of the other tasks' cells
+    shortest = {m: min(len(column) for column in c) for m, c in matrices.items()}
+    complete = {m: np.hstack([column[:shortest[m]] for column in c]) for m, c in matrices.items()
+                if len(c) == len(cells)}
+    overall = None
+    if len(cells) > 1 and complete:
+        overall = {"interval": _interval(complete, reps, BOOTSTRAP_SEED),
+                   "improvement": _improvement(complete, reps, BOOTSTRAP_SEED),
+                   "runs": {m: f"{c.shape[0]} × {c.shape[1]} tasks"
+                               + (" (the first of each)" if any(len(col) > c.shape[0] for col in matrices[m])
+                                  else "") for m, c in complete.items()},
+                   # counted over the runs the aggregate holds (each task's first ones)
+                   "diverged": {m: int(sum(d[:shortest[m]].sum() for d, _ in flags[m])) for m in complete},
+                   "stuck": {m: int(sum(x[:shortest[m]].sum() for _, x in flags[m])) for m in complete}}
+    return {"per_task": per_task, "overall": overall, "all_runs": complete if complete else None,
+            "tasks": list(cells), "partial": [m for m in matrices if m not in complete]}
+
+
+def _curves(runs: dict[str, Any], level: tuple[float, float]) -> dict[str, Any]:
+    """One task and budget's normalised learning curves at up to CURVE_POINTS steps, and each method's
+    CPU seconds per agent step (None where not measured)."""
+    low, optimum = level
+    steps = next(iter(runs.values()))["steps"]
+    picks = np.unique(np.linspace(0, len(steps) - 1, min(CURVE_POINTS, len(steps))).round().astype(int))
+    return {"steps": steps[picks],
+            "scores": {m: scoring.normalised(r["curve"][:, picks], low, optimum) for m, r in runs.items()},
+            "cpu_per_step": {m: r.get("cpu_per_step") for m, r in runs.items()}}
 
 
 # ----------------------------------------------------------------------------- figures
