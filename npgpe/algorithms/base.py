@@ -27,6 +27,10 @@ class DivergedError(FloatingPointError):
     def __reduce__(self):  # crosses from a worker process with its trial
         return type(self), (str(self), self.trial)
 
+    def naming(self, trial: int) -> str:
+        """The message with the run's trial number ``trial`` where it names the learner's row."""
+        return str(self).replace(f" of trial {self.trial} ", f" of trial {trial} ", 1)
+
 
 def number(default, low=-math.inf, high=math.inf, low_open=False, high_open=False, integer=False, doc="",
            neutral=False):

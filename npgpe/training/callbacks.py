@@ -59,20 +59,23 @@ class Progress(Callback):
 
 class Recording(Callback):
     """Records the chunk's ``record_trials`` every ``record_every`` steps to ``run.rrd`` in the run
-    directory (``run-N.rrd`` for the N-th resumption), through :class:`npgpe.recording.Recorder`."""
+    directory (``run-N.rrd`` for the N-th resumption), through :class:`npgpe.recording.Recorder`;
+    or the trials ``trials`` (the chunk's rows ``rows``) to the file ``path``."""
 
-    def __init__(self, run_dir: Path, rows: list[int]):
+    def __init__(self, run_dir: Path, rows: list[int], trials: list[int] | None = None, path: Path | None = None):
         self.run_dir, self.rows, self.recorder = Path(run_dir), rows, None
+        self.trials, self.path = trials, path
 
     def on_start(self, chunk, start: int) -> None:
         from npgpe.recording import Recorder
 
         config, batch, controller = chunk.plan.config, chunk.batch, chunk.plan.controller
         existing = sorted(self.run_dir.glob("run*.rrd"))
-        path = self.run_dir / ("run.rrd" if start == 0 or not existing else f"run-{len(existing)}.rrd")
+        path = self.path or self.run_dir / ("run.rrd" if start == 0 or not existing else f"run-{len(existing)}.rrd")
+        trials = list(config.record_trials) if self.trials is None else self.trials
         self.every = config.record_every
         self.recorder = Recorder(path, recording_id=f"npgpe-{config.task}-{config.learner}-seed{config.seed}",
-                                 model=batch.model, trials=list(config.record_trials), joint_names=batch.joint_names,
+                                 model=batch.model, trials=trials, joint_names=batch.joint_names,
                                  param_shape=(controller.n_controls, controller.n_state),
                                  exploration_scale_of=chunk.learner.exploration_scale)
 
