@@ -375,16 +375,21 @@ def split_cell(out: Path, task: str, algorithm: str, steps: int, result: dict, s
 
 
 def write_bench_spec(out: Path, runs: int, hparams: dict[str, dict[str, dict]], invocations: list,
-                     split_runs: int | None = None, split: list[str] = ()) -> None:
+                     split_runs: int | None = None, split: list[str] = (), planned=((), (), ())) -> None:
     """``out``/bench.json, the spec ``npgpe bench --report`` reads; ``hparams[task][algorithm]`` as run, and
-    with ``split_runs`` the cells (``TASK/METHOD at BUDGET``) that ran that many because their runs split."""
+    with ``split_runs`` the cells (``TASK/METHOD at BUDGET``) that ran that many because their runs split.
+    Its tasks, methods and budgets: those of the cells in results.csv and ``planned`` (tasks, methods,
+    budgets: this invocation's), so that the report of a bench stopped early names the cells not run yet."""
     import csv
 
-    with open(out / "results.csv", newline="") as handle:
-        rows = list(csv.DictReader(handle))
-    spec = {"tasks": list(dict.fromkeys(r["task"] for r in rows)),
-            "methods": list(dict.fromkeys(r["learner"] for r in rows)),
-            "budgets": sorted({int(r["steps"]) for r in rows}), "runs": runs, "seed": bench.HELD_OUT_SEED,
+    rows = []
+    if (out / "results.csv").exists():
+        with open(out / "results.csv", newline="") as handle:
+            rows = list(csv.DictReader(handle))
+    tasks, methods, budgets = planned
+    spec = {"tasks": list(dict.fromkeys([*(r["task"] for r in rows), *tasks])),
+            "methods": list(dict.fromkeys([*(r["learner"] for r in rows), *methods])),
+            "budgets": sorted({*(int(r["steps"]) for r in rows), *budgets}), "runs": runs, "seed": bench.HELD_OUT_SEED,
             "greedy_steps": bench.GREEDY_STEPS,
             "hparams": {t: {a: h for a, h in algos.items() if h}
                         for t, algos in _merged(out / bench.BENCH_FILE, "hparams", hparams).items() if any(algos.values())},
@@ -695,10 +700,14 @@ def bench_cells(args, runs: int, tuned, hparams) -> None:
     previous = json.loads(spec_file.read_text()) if spec_file.exists() else {}
     used: dict[str, dict[str, dict]] = {}
     done = []
+    planned = (args.tasks, [method_name(a, args.implementation) for a in args.algos], [args.steps])
     for task in args.tasks:
         for algorithm in args.algos:
             method = method_name(algorithm, args.implementation)  # a --tuned table's entries are by method
             point = {**tuned.get(task, {}).get(method, {}), **hparams}
+            # the spec before each cell: a report of this bench, stopped here, reads the cells so far
+            write_bench_spec(args.bench, runs, used, previous.get("invocations", []),
+                             previous.get("split_runs"), previous.get("split", []), planned)
             used.setdefault(task, {})[method] = point
             result = run_cell(args.bench, task, algorithm, args.steps, runs, point, args.torch_threads,
                               implementation=args.implementation)

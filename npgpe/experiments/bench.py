@@ -137,6 +137,9 @@ def run_bench(task_names: str, methods: str, budgets: str, runs: int, out: str |
     sweep.prepare_out(out)
     with writer_lock.held(out):  # from reading bench.json to writing it (the sweep inside takes it again)
         previous = read_spec(out)
+        # the spec before any cell runs, so that --report reads a bench that is stopped before it ends
+        _write_invocation(out, previous, None, chosen_tasks, chosen, chosen_budgets, runs, hparams, num_cpus,
+                          split_runs, previous.get("split", []))
         report = sweep.run_sweep(configs, out, address=address, num_cpus=num_cpus, retries=retries, swept_keys=[],
                                  progress=progress)
         # once every first cell is done (a failed one is the same command's to rerun, not this step's)
@@ -177,18 +180,22 @@ def _split_cells(configs: list, rows: list[dict[str, Any]], out: Path, split_run
 
 def _write_invocation(out: Path, previous, report, chosen_tasks, chosen, chosen_budgets, runs, hparams,
                       num_cpus, split_runs=None, split=()) -> None:
+    """``out/bench.json``: the bench's spec and its invocations, the earlier ones and this one (``report``;
+    None: before it has run)."""
     from npgpe.training.rundir import write_json
 
     invocations = [*previous.get("invocations", []),
-                   {"cells_ran": len(report["ran"]), "cells_reused": report["reused"],
-                    "wall_seconds": report["wall_seconds"], "trial_steps_per_second": report["trial_steps_per_second"],
-                    "num_cpus": num_cpus or os.cpu_count()}]
+                   *([] if report is None else [
+                       {"cells_ran": len(report["ran"]), "cells_reused": report["reused"],
+                        "wall_seconds": report["wall_seconds"], "trial_steps_per_second": report["trial_steps_per_second"],
+                        "num_cpus": num_cpus or os.cpu_count()}])]
     spec = {"tasks": chosen_tasks, "methods": chosen, "budgets": chosen_budgets, "runs": runs,
             "seed": HELD_OUT_SEED, "greedy_steps": GREEDY_STEPS, "hparams": hparams, "invocations": invocations}
     if split_runs:
         spec.update(split_runs=split_runs, split=list(split))
-    if report.get("untuned"):  # tasks whose cells ran the registered defaults: the table had none for them
-        spec["untuned_tasks"] = report["untuned"]
+    untuned = [t for t in chosen_tasks if t not in hparams] if report is None else report.get("untuned")
+    if untuned:  # tasks whose cells ran the registered defaults: the table had none for them
+        spec["untuned_tasks"] = untuned
     write_json(out / BENCH_FILE, spec)
 
 

@@ -104,6 +104,7 @@ def analyse(out: str | os.PathLike, reps: int = 2000) -> dict[str, Any]:
     levels = {task: scoring.reference_levels(task) for task in task_names}
     analysis: dict[str, Any] = {"levels": levels, "methods": methods, "tasks": task_names, "budgets": budgets,
                                 "failed": data["failed"], "split_failed": data.get("split_failed", []),
+                                "not_run": data.get("not_run", []),
                                 "spec": data["spec"], "results": {}, "curves": {}}
     for budget in budgets:
         # the tasks run at this budget: one with no cell here neither gets a table nor blocks the aggregate
@@ -345,6 +346,9 @@ def _bench_lines(analysis: dict[str, Any]) -> list[str]:
     if analysis["failed"]:
         lines += ["Failed cells (not in the tables): " + "; ".join(f"{t}/{m} at {b}: {why}"
                                                                   for t, b, m, why in analysis["failed"]), ""]
+    if analysis["not_run"]:
+        lines += ["**Not run yet** (the bench stopped before these cells; the same command runs them, and they are "
+                  "not in the tables): " + ", ".join(f"{t}/{m} at {b}" for t, b, m in analysis["not_run"]), ""]
     if analysis["split_failed"]:
         lines += ["Reruns with more runs that failed (the tables hold the first cell's runs): "
                   + "; ".join(f"{t}/{m} at {b}: {why}" for t, b, m, why in analysis["split_failed"]), ""]

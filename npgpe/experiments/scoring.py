@@ -127,8 +127,12 @@ def _read_one(out: str | os.PathLike) -> dict[str, Any]:
             failed.append((*key, stopped))
     # a failed rerun with more runs (--split-runs) of a cell that is there: reported apart, not as missing
     split_failed = [f for f in failed if f[:3] in found]
+    # the spec's cells with no row: a bench stopped before it ran them (the same command runs them)
+    tried = set(found) | {f[:3] for f in failed}
+    not_run = [(t, int(b), m) for t in spec.get("tasks", []) for b in spec.get("budgets", [])
+               for m in spec.get("methods", []) if (t, int(b), m) not in tried]
     return {"cells": found, "failed": [f for f in failed if f[:3] not in found], "split_failed": split_failed,
-            "spec": spec}
+            "not_run": not_run, "spec": spec}
 
 
 def _why_stopped(result: dict[str, Any]) -> str:
@@ -161,14 +165,15 @@ def _larger(one: dict[str, Any], other: dict[str, Any], out: Path, key: tuple) -
 def read_bench(out: str | os.PathLike | list) -> dict[str, Any]:
     """The finished cells of one bench directory, or of several read as one (e.g. ``npgpe bench``'s and
     tools/sb3_baselines.py's ``--bench``): {(task, budget, method): {"final", "greedy" (runs,), "curve"
-    (runs, windows), "steps" (windows,), "diverged", "hparams"}}, the failed cells and the merged spec;
+    (runs, windows), "steps" (windows,), "diverged", "hparams"}}, the failed cells, the cells of a spec not
+    run yet (``not_run``: a bench stopped before them) and the merged spec;
     ValueError when a directory holds no bench, when two hold the same cell, or when they were scored
     differently (held-out seed, greedy steps)."""
     outs = [out] if isinstance(out, (str, os.PathLike)) else list(out)
     if not outs:
         raise ValueError("--report needs a bench directory")
     parts = [_read_one(o) for o in outs]
-    cells, failed, split_failed = {}, [], []
+    cells, failed, split_failed, not_run = {}, [], [], []
     spec: dict[str, Any] = {"tasks": [], "methods": [], "budgets": [], "runs": [], "hparams": {}, "invocations": []}
     for o, part in zip(outs, parts):
         twice = sorted(set(cells) & set(part["cells"]))
@@ -178,6 +183,7 @@ def read_bench(out: str | os.PathLike | list) -> dict[str, Any]:
         cells.update(part["cells"])
         failed += part["failed"]
         split_failed += part["split_failed"]
+        not_run += part["not_run"]
         theirs = part["spec"]
         for key in ("seed", "greedy_steps"):
             if spec.setdefault(key, theirs.get(key)) != theirs.get(key):
@@ -199,7 +205,7 @@ def read_bench(out: str | os.PathLike | list) -> dict[str, Any]:
     spec["runs"] = counts[0] if len(counts) == 1 else " or ".join(map(str, counts))  # each table's runs column
     if "split_runs" in spec:
         spec["split_runs"] = " or ".join(map(str, sorted(set(spec["split_runs"]), reverse=True)))
-    return {"cells": cells, "failed": failed, "split_failed": split_failed, "spec": spec}
+    return {"cells": cells, "failed": failed, "split_failed": split_failed, "not_run": not_run, "spec": spec}
 
 
 def normalised(values: np.ndarray, low: float, optimum: float) -> np.ndarray:

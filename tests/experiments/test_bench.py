@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from npgpe.experiments import bench, leaderboard, scoring
+from npgpe.experiments import bench, leaderboard, scoring, sweep
 from npgpe.training import train
 from npgpe.cli import main
 from test_cli import assert_refused
@@ -376,6 +376,31 @@ def test_the_aggregate_covers_the_tasks_run_at_its_budget_and_names_the_methods_
     assert [line.split(":")[0] for line in lines] == ["Hyper-parameters at 300 steps", "Hyper-parameters at 500 steps"]
     tuned = json.dumps(bench.load_hparams()["lqr"]["npg-w"], sort_keys=True)
     assert all(f"lqr/npg-w: {tuned}" in line for line in lines)
+
+
+def test_a_bench_stopped_after_its_first_cell_reports_it_and_names_the_cells_not_run(local_ray, tmp_path,
+                                                                                       monkeypatch, capsys):
+    """An interrupt after the first of two cells (exit 130): --report reads the finished cell and names the
+    other as not run yet; the same command then runs only that one, and the report names none."""
+    out, doc = tmp_path / "stopped", tmp_path / "report.md"
+    real = sweep._run_on_ray
+
+    def first_then_interrupt(todo, *args):
+        real(todo[:1], *args)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(sweep, "_run_on_ray", first_then_interrupt)
+    assert main([*ARGV, "--out", str(out)]) == 130
+    monkeypatch.undo()
+    assert [r["learner"] for r in _rows(out)] == ["npg-w"]
+    assert main(["bench", "--report", str(out), "--doc", str(doc), "--reps", "50"]) == 0
+    text = doc.read_text()
+    assert "**Not run yet**" in text and "lqr/npg-u at 500" in text and "| npg-w | 4 |" in text
+    assert "| npg-u |" not in text
+    assert main([*ARGV, "--out", str(out)]) == 0
+    assert [r["learner"] for r in _rows(out)] == ["npg-w", "npg-u"]
+    assert main(["bench", "--report", str(out), "--doc", str(doc), "--reps", "50"]) == 0
+    assert "Not run yet" not in doc.read_text() and "| npg-u | 4 |" in doc.read_text()
 
 
 def test_runs_split_when_a_tenth_or_more_lie_on_each_side_of_the_stuck_line():

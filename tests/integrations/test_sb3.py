@@ -412,6 +412,33 @@ def test_an_interrupted_cell_keeps_its_finished_runs_and_measures_its_cpu(tmp_pa
     assert "### At equal compute" in text and f"| lqr, 300 | {result['cpu_seconds_per_trial_step'] * 1e3:.3g} |" in text
 
 
+def test_a_bench_stopped_in_its_second_cell_reports_the_first_and_names_the_second(tmp_path, monkeypatch):
+    """An interrupt in the second of two cells (lqr, then crawler): bench.json is already there, so
+    --report reads the lqr cell and names crawler/ppo as not run yet."""
+    sys.path.insert(0, str(ROOT / "tools"))
+    import sb3_baselines
+    from npgpe.cli import main
+
+    real = sb3_baselines.run_cell
+
+    def interrupted_on_the_crawler(out, task, *args, **kwargs):
+        if task == "crawler":
+            raise KeyboardInterrupt
+        return real(out, task, *args, **kwargs)
+
+    monkeypatch.setattr(sb3_baselines, "run_cell", interrupted_on_the_crawler)
+    out = tmp_path / "sb3"
+    with pytest.raises(KeyboardInterrupt):
+        sb3_baselines.main(["--tasks", "lqr", "crawler", "--algos", "ppo", "--steps", "300", "--bench", str(out),
+                            "--runs", "2", "--hparams", "n_steps=64", "batch_size=32", "n_epochs=1"])
+    spec = json.loads((out / "bench.json").read_text())
+    assert spec["tasks"] == ["lqr", "crawler"] and spec["methods"] == ["ppo"] and spec["budgets"] == [300]
+    doc = tmp_path / "LEADERBOARD.md"
+    assert main(["bench", "--report", str(out), "--doc", str(doc), "--reps", "20"]) == 0
+    text = doc.read_text()
+    assert "**Not run yet**" in text and "crawler/ppo at 300" in text and "| ppo | 2 |" in text
+
+
 def test_sb3_learning_rate_tuning_chooses_the_best_cell_and_the_bench_uses_it(tmp_path):
     """--tune: nine learning rates around SB3's 3e-4, each a cell of the tuning seed, then the leaderboard's
     extension rounds toward an edge; the table names the rate whose runs have the best lower quartile of
