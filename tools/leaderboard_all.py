@@ -17,13 +17,15 @@ itself (a finished cell is read back, never rerun), so this command, started aga
   split, as in lane 1);
 - then ``npgpe bench --report`` over every bench directory, into ``--doc``.
 
-``--dry-run`` prints the commands and runs nothing. Bad input is one line and exit 2; an interrupt stops
+``--dry-run`` prints the commands and runs nothing; ``--times`` prints what each stage has cost so far (its
+finished cells' wall and CPU seconds, read from their result.json) and runs nothing. Bad input is one line and exit 2; an interrupt stops
 the lane's command (the finished cells are kept) and exits 130.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import shlex
@@ -71,6 +73,32 @@ def lanes(args) -> tuple[list[tuple[str, list[str]]], list[tuple[str, list[str]]
                 benches.append(out / f"{algo}-bench{b}")
     report = [*npgpe, "--report", *map(str, benches), "--doc", str(args.doc), *label(args)]
     return lane1, lane2, report
+
+
+def stage_times(out: Path, stages: list[tuple[str, list[str]]]) -> list[str]:
+    """A markdown table of what each stage has cost so far: its finished cells, the sum of their wall
+    seconds (each cell runs on one core: core-seconds, inflated where the cores were shared), the sum of
+    their CPU seconds (learner and physics; the cells that measure it), and the runs kept by its
+    unfinished SB3 cells."""
+    lines = ["| stage | cells done | wall s, summed over cells | CPU s (cells measured) | runs kept, unfinished cells |",
+             "|---|---|---|---|---|"]
+    for name, _ in stages:
+        cells = out / name / "cells"
+        wall = cpu = 0.0
+        done = measured = 0
+        for path in sorted(cells.glob("*/result.json")):
+            try:
+                result = json.loads(path.read_text())
+            except (OSError, ValueError):
+                continue
+            done += 1
+            wall += float(result.get("wall_seconds") or 0.0)
+            if result.get("train_cpu_seconds") is not None:
+                cpu, measured = cpu + float(result["train_cpu_seconds"]), measured + 1
+        kept = sum(1 for path in cells.glob("*/run-*.json") if not (path.parent / "result.json").exists())
+        lines.append(f"| {name} | {done} | {wall:.0f} | " + (f"{cpu:.0f} ({measured})" if measured else "–")
+                     + f" | {kept or ''} |")
+    return lines
 
 
 def split_runs(args, runs: int) -> int:
@@ -156,6 +184,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--doc", type=Path, default=ROOT / "docs" / "LEADERBOARD.md")
     parser.add_argument("--python", default=sys.executable, help=argparse.SUPPRESS)
     parser.add_argument("--dry-run", action="store_true", help="print the commands, run nothing")
+    parser.add_argument("--times", action="store_true", help="print each stage's cost so far, run nothing")
     args = parser.parse_args(argv)
     args.out, args.doc = args.out.resolve(), args.doc.resolve()  # the stages run from the project's root
     for flag in ("runs", "split_runs", "sb3_runs", "sac_runs"):
@@ -189,11 +218,14 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_sb3:
         import importlib.util
 
-        if importlib.util.find_spec("stable_baselines3") is None and not args.dry_run:
+        if importlib.util.find_spec("stable_baselines3") is None and not (args.dry_run or args.times):
             parser.exit(2, 'error: PPO and SAC need Stable-Baselines3 (pip install -e ".[baselines]"); or --no-sb3\n')
         if args.num_cpus is None and args.address is None:
             args.num_cpus = max(1, (os.cpu_count() or 2) - 1)
     lane1, lane2, report = lanes(args)
+    if args.times:
+        print("\n".join(stage_times(args.out, [*lane1, *lane2])))
+        return 0
     if args.dry_run:
         for name, command in [*lane1, *lane2, ("report", report)]:
             print(f"{name}: {shlex.join(command)}")

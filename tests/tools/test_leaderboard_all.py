@@ -93,6 +93,14 @@ def test_a_tiny_board_runs_end_to_end(tmp_path):
     for budget, entry in ((300, first), (500, second)):  # each budget's own table
         assert f"lqr/npg-w: {json.dumps(entry['hparams'], sort_keys=True)}" in listed[f"Hyper-parameters at {budget} steps"]
     # resuming is each stage's own (tests/experiments/test_bench.py: a second invocation reruns nothing)
+    times = _run(*args, "--times")  # each stage's cells and their summed wall and CPU seconds
+    assert times.returncode == 0, times.stderr[-2000:]
+    rows = {line.split(" | ")[0].strip("| "): line.split(" | ") for line in times.stdout.splitlines()[2:]}
+    assert list(rows) == ["tune300", "tune500", "bench300", "bench500"]
+    for stage, row in rows.items():
+        results = [json.loads(p.read_text()) for p in (board / stage / "cells").glob("*/result.json")]
+        assert int(row[1]) == len(results) > 0
+        assert row[3] == f"{sum(r['train_cpu_seconds'] for r in results):.0f} ({len(results)})"
 
 
 @pytest.mark.heavy
