@@ -375,27 +375,29 @@ def split_cell(out: Path, task: str, algorithm: str, steps: int, result: dict, s
 
 
 def write_bench_spec(out: Path, runs: int, hparams: dict[str, dict[str, dict]], invocations: list,
-                     split_runs: int | None = None, split: list[str] = (), planned=((), (), ())) -> None:
+                     split_runs: int | None = None, split: list[str] = (), pending: list | None = None) -> None:
     """``out``/bench.json, the spec ``npgpe bench --report`` reads; ``hparams[task][algorithm]`` as run, and
     with ``split_runs`` the cells (``TASK/METHOD at BUDGET``) that ran that many because their runs split.
-    Its tasks, methods and budgets: those of the cells in results.csv and ``planned`` (tasks, methods,
-    budgets: this invocation's), so that the report of a bench stopped early names the cells not run yet."""
+    ``pending``: the [task, method, budget] of an invocation that has not ended, so that the report of a
+    bench stopped midway names those with no row yet."""
     import csv
 
     rows = []
     if (out / "results.csv").exists():
         with open(out / "results.csv", newline="") as handle:
             rows = list(csv.DictReader(handle))
-    tasks, methods, budgets = planned
-    spec = {"tasks": list(dict.fromkeys([*(r["task"] for r in rows), *tasks])),
-            "methods": list(dict.fromkeys([*(r["learner"] for r in rows), *methods])),
-            "budgets": sorted({*(int(r["steps"]) for r in rows), *budgets}), "runs": runs, "seed": bench.HELD_OUT_SEED,
+    cells = [(r["task"], r["learner"], int(r["steps"])) for r in rows] + [tuple(c) for c in pending or []]
+    spec = {"tasks": list(dict.fromkeys(t for t, _, _ in cells)),
+            "methods": list(dict.fromkeys(m for _, m, _ in cells)),
+            "budgets": sorted({b for _, _, b in cells}), "runs": runs, "seed": bench.HELD_OUT_SEED,
             "greedy_steps": bench.GREEDY_STEPS,
             "hparams": {t: {a: h for a, h in algos.items() if h}
                         for t, algos in _merged(out / bench.BENCH_FILE, "hparams", hparams).items() if any(algos.values())},
             "invocations": invocations}
     if split_runs:
         spec.update(split_runs=split_runs, split=list(split))
+    if pending:
+        spec["pending"] = [list(c) for c in pending]
     write_json(out / bench.BENCH_FILE, spec)
 
 
@@ -700,14 +702,14 @@ def bench_cells(args, runs: int, tuned, hparams) -> None:
     previous = json.loads(spec_file.read_text()) if spec_file.exists() else {}
     used: dict[str, dict[str, dict]] = {}
     done = []
-    planned = (args.tasks, [method_name(a, args.implementation) for a in args.algos], [args.steps])
+    pending = [[t, method_name(a, args.implementation), args.steps] for t in args.tasks for a in args.algos]
     for task in args.tasks:
         for algorithm in args.algos:
             method = method_name(algorithm, args.implementation)  # a --tuned table's entries are by method
             point = {**tuned.get(task, {}).get(method, {}), **hparams}
             # the spec before each cell: a report of this bench, stopped here, reads the cells so far
             write_bench_spec(args.bench, runs, used, previous.get("invocations", []),
-                             previous.get("split_runs"), previous.get("split", []), planned)
+                             previous.get("split_runs"), previous.get("split", []), pending)
             used.setdefault(task, {})[method] = point
             result = run_cell(args.bench, task, algorithm, args.steps, runs, point, args.torch_threads,
                               implementation=args.implementation)

@@ -137,11 +137,16 @@ def run_bench(task_names: str, methods: str, budgets: str, runs: int, out: str |
     sweep.prepare_out(out)
     with writer_lock.held(out):  # from reading bench.json to writing it (the sweep inside takes it again)
         previous = read_spec(out)
-        # the spec before any cell runs, so that --report reads a bench that is stopped before it ends
+        # the spec before any cell runs, with the cells still to run, so that --report reads a bench stopped
+        # before it ends; restored where the sweep refuses its input
         _write_invocation(out, previous, None, chosen_tasks, chosen, chosen_budgets, runs, hparams, num_cpus,
-                          split_runs, previous.get("split", []))
-        report = sweep.run_sweep(configs, out, address=address, num_cpus=num_cpus, retries=retries, swept_keys=[],
-                                 progress=progress)
+                          split_runs, previous.get("split", []), pending=[[c.task, c.learner, c.steps] for c in configs])
+        try:
+            report = sweep.run_sweep(configs, out, address=address, num_cpus=num_cpus, retries=retries,
+                                     swept_keys=[], progress=progress)
+        except ValueError:
+            _restore_spec(out, previous)
+            raise
         # once every first cell is done (a failed one is the same command's to rerun, not this step's)
         more = _split_cells(configs, report["rows"], out, split_runs) if split_runs and not report["failed"] else []
         if more:  # the first cells again (all reused) beside the larger ones, so that results.csv holds both
@@ -178,10 +183,21 @@ def _split_cells(configs: list, rows: list[dict[str, Any]], out: Path, split_run
     return more
 
 
+def _restore_spec(out: Path, previous: dict[str, Any]) -> None:
+    """``out/bench.json`` back as it was before this invocation (none: removed)."""
+    from npgpe.training.rundir import write_json
+
+    if previous:
+        write_json(out / BENCH_FILE, previous)
+    else:
+        (out / BENCH_FILE).unlink(missing_ok=True)
+
+
 def _write_invocation(out: Path, previous, report, chosen_tasks, chosen, chosen_budgets, runs, hparams,
-                      num_cpus, split_runs=None, split=()) -> None:
+                      num_cpus, split_runs=None, split=(), pending=None) -> None:
     """``out/bench.json``: the bench's spec and its invocations, the earlier ones and this one (``report``;
-    None: before it has run)."""
+    None: before it has run, with ``pending``, the [task, method, budget] of its cells, which a report of
+    the bench stopped midway names where they have no row)."""
     from npgpe.training.rundir import write_json
 
     invocations = [*previous.get("invocations", []),
@@ -193,6 +209,8 @@ def _write_invocation(out: Path, previous, report, chosen_tasks, chosen, chosen_
             "seed": HELD_OUT_SEED, "greedy_steps": GREEDY_STEPS, "hparams": hparams, "invocations": invocations}
     if split_runs:
         spec.update(split_runs=split_runs, split=list(split))
+    if pending:
+        spec["pending"] = pending
     untuned = [t for t in chosen_tasks if t not in hparams] if report is None else report.get("untuned")
     if untuned:  # tasks whose cells ran the registered defaults: the table had none for them
         spec["untuned_tasks"] = untuned

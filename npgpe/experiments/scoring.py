@@ -127,10 +127,10 @@ def _read_one(out: str | os.PathLike) -> dict[str, Any]:
             failed.append((*key, stopped))
     # a failed rerun with more runs (--split-runs) of a cell that is there: reported apart, not as missing
     split_failed = [f for f in failed if f[:3] in found]
-    # the spec's cells with no row: a bench stopped before it ran them (the same command runs them)
+    # the cells of an invocation that has not ended (its spec's "pending") with no row: a bench stopped
+    # before it ran them (the same command runs them)
     tried = set(found) | {f[:3] for f in failed}
-    not_run = [(t, int(b), m) for t in spec.get("tasks", []) for b in spec.get("budgets", [])
-               for m in spec.get("methods", []) if (t, int(b), m) not in tried]
+    not_run = [(t, int(b), m) for t, m, b in spec.get("pending", []) if (t, int(b), m) not in tried]
     return {"cells": found, "failed": [f for f in failed if f[:3] not in found], "split_failed": split_failed,
             "not_run": not_run, "spec": spec}
 
@@ -201,6 +201,7 @@ def read_bench(out: str | os.PathLike | list) -> dict[str, Any]:
             for budget in theirs.get("budgets", []):  # a table per budget: each may be tuned at its own
                 spec.setdefault("hparams_by_budget", {}).setdefault(budget, {}).setdefault(task, {}).update(methods)
         spec["invocations"] += theirs.get("invocations", [])
+    not_run = [key for key in dict.fromkeys(not_run) if key not in cells]  # another directory may hold it
     counts = sorted({r for r in spec["runs"] if r is not None}, reverse=True)
     spec["runs"] = counts[0] if len(counts) == 1 else " or ".join(map(str, counts))  # each table's runs column
     if "split_runs" in spec:

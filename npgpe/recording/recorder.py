@@ -361,3 +361,22 @@ class Recorder:
         self.close()
 
 
+def recorded_until(paths) -> dict[int, int]:
+    """trial → the last ``step`` recorded for it in the files ``paths`` (read back with RrdReader): where a
+    resumed or rerun training goes on recording, so that it records each step once."""
+    import pyarrow.compute as pc
+    from rerun.chunk import RrdReader
+
+    last: dict[int, int] = {}
+    for path in paths:
+        for chunk in RrdReader(path).stream():
+            parts = str(chunk.entity_path).strip("/").split("/")
+            if chunk.is_static or len(parts) < 2 or parts[0] != "trial" or not parts[1].isdigit():
+                continue
+            batch = chunk.to_record_batch()
+            if "step" in batch.schema.names and batch.num_rows:
+                top = pc.max(batch.column("step")).as_py()
+                if top is not None:
+                    last[int(parts[1])] = max(last.get(int(parts[1]), -1), int(top))
+    return last
+

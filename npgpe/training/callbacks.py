@@ -58,21 +58,26 @@ class Progress(Callback):
 
 
 class Recording(Callback):
-    """Records the chunk's ``record_trials`` every ``record_every`` steps to ``run.rrd`` in the run
-    directory (``run-N.rrd`` for the N-th resumption), through :class:`npgpe.recording.Recorder`;
-    or the trials ``trials`` (the chunk's rows ``rows``) to the file ``path``."""
+    """Records the chunk's ``record_trials`` (the chunk's rows ``rows``) every ``record_every`` steps to
+    ``run.rrd`` in the run directory, through :class:`npgpe.recording.Recorder`. Where the directory holds
+    recordings already (a resumed run, or the rerun of a chunk whose trial stopped, which trains again
+    from step 0), it writes ``run-N.rrd`` and only the steps after those recorded for its trials, so that
+    the run's files, opened together, hold each step of each recorded trial once."""
 
-    def __init__(self, run_dir: Path, rows: list[int], trials: list[int] | None = None, path: Path | None = None):
-        self.run_dir, self.rows, self.recorder = Path(run_dir), rows, None
-        self.trials, self.path = trials, path
+    def __init__(self, run_dir: Path, rows: list[int], trials: list[int] | None = None):
+        self.run_dir, self.rows, self.trials, self.recorder = Path(run_dir), rows, trials, None
 
     def on_start(self, chunk, start: int) -> None:
         from npgpe.recording import Recorder
+        from npgpe.recording.recorder import recorded_until
 
         config, batch, controller = chunk.plan.config, chunk.batch, chunk.plan.controller
-        existing = sorted(self.run_dir.glob("run*.rrd"))
-        path = self.path or self.run_dir / ("run.rrd" if start == 0 or not existing else f"run-{len(existing)}.rrd")
         trials = list(config.record_trials) if self.trials is None else self.trials
+        existing = sorted(self.run_dir.glob("run*.rrd"))
+        recorded = recorded_until(existing)
+        # each recorded trial's earlier files end at the same step (they are recorded together)
+        self.after = min((recorded.get(k, -1) for k in trials), default=-1)
+        path = self.run_dir / ("run.rrd" if not existing else f"run-{len(existing)}.rrd")
         self.every = config.record_every
         self.recorder = Recorder(path, recording_id=f"npgpe-{config.task}-{config.learner}-seed{config.seed}",
                                  model=batch.model, trials=trials, joint_names=batch.joint_names,
@@ -80,7 +85,7 @@ class Recording(Callback):
                                  exploration_scale_of=chunk.learner.exploration_scale)
 
     def on_step(self, chunk, t, s, u, r) -> None:
-        if t % self.every:
+        if t % self.every or t <= self.after:
             return
         rows, batch = self.rows, chunk.batch
         xpos, xquat = batch.body_poses(rows)

@@ -279,9 +279,9 @@ def train_chunk_alone(plan: Plan, index: int = 0, run_dir: Path | None = None, r
     workers. The chunk's results as parts: each stopped trial's own (its curve up to the stop, NaN
     scores), then the rest. A stop signal during such a rerun stops it after its current step, and the
     chunk is "interrupted" at the step its checkpoint holds (0: none), where a resume starts: it meets the
-    same stop and trains the same rerun again. A recording follows the rerun (:func:`_rerun_recording`)."""
+    same stop and trains the same rerun again. A recording goes on in the rerun (:func:`_rerun_recording`)."""
     part = train_chunk(plan, index, run_dir, resume, progress)
-    parts, recorded = [], False
+    parts = []
     while "interrupted" not in part and part["stopped"]:
         trials = [int(k) for k in part["trials"]]
         stop = part["stopped"]
@@ -293,46 +293,23 @@ def train_chunk_alone(plan: Plan, index: int = 0, run_dir: Path | None = None, r
         spent = part["train_seconds"]
         if STOP.signum is None:  # else a stop came as the last one ended (the next catching would forget it)
             recording = _rerun_recording(plan, index, run_dir, rest.chunks[0])
-            recorded = recorded or recording is not None
             part = train_chunk(rest, 0, None, False, progress, [] if recording is None else [recording],
                                catch_stop=run_dir is not None)
         if STOP.signum is not None or "interrupted" in part:
-            if recorded:
-                (run_dir / RERUN_RECORDING).unlink(missing_ok=True)  # the earlier recording stays, for the resume
             return [{"trials": np.array(plan.chunks[index]), "interrupted": _checkpointed_step(plan, index, run_dir)}]
         part["train_seconds"] += spent  # one after the other, in this process
-    if recorded:
-        stopped_recorded = {int(p["trials"][0]) for p in parts} & set(plan.config.record_trials)
-        _adopt_rerun_recording(run_dir, keep_earlier=bool(stopped_recorded))
     return [*parts, part]
 
 
-RERUN_RECORDING = ".rerun.rrd"  # a rerun's recording while it trains; run.rrd once it has ended
-STOPPED_RECORDING = "stopped"  # the attempt before the reruns, kept when a recorded trial stopped in it
-
-
 def _rerun_recording(plan: Plan, index: int, run_dir: Path | None, rest: tuple[int, ...]) -> Recording | None:
-    """The recording of a rerun, of the recorded trials still in it, from step 0: a rerun covers the
-    whole run of those trials, where the attempt before it ended at the stop. None when the run records
+    """The recording of a rerun, of the recorded trials still in it: it goes on after the steps the attempt
+    before it recorded (the same numbers, bit for bit), to the rerun's end. None when the run records
     nothing here (or none of its recorded trials is left)."""
     config = plan.config
     kept = [k for k in config.record_trials if k in rest]
     if not (config.record and index == 0 and run_dir is not None and kept):
         return None
-    return Recording(run_dir, [rest.index(k) for k in kept], trials=kept, path=run_dir / RERUN_RECORDING)
-
-
-def _adopt_rerun_recording(run_dir: Path, keep_earlier: bool) -> None:
-    """The last rerun's recording becomes the run's ``run.rrd``. The earlier attempts' files are removed
-    (the rerun holds the same steps of the same trials, bit for bit, and the rest of the run), or, when a
-    recorded trial stopped in them, kept as ``stopped.rrd`` (``stopped-N.rrd``: the resumptions), the
-    only record of that trial's steps."""
-    for number, earlier in enumerate(sorted(run_dir.glob("run*.rrd"))):
-        if keep_earlier:
-            os.replace(earlier, run_dir / (STOPPED_RECORDING + (f"-{number}" if number else "") + ".rrd"))
-        else:
-            earlier.unlink()
-    os.replace(run_dir / RERUN_RECORDING, run_dir / "run.rrd")
+    return Recording(run_dir, [rest.index(k) for k in kept], trials=kept)
 
 
 def _checkpointed_step(plan: Plan, index: int, run_dir: Path | None) -> int:

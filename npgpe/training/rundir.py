@@ -1,8 +1,7 @@
 """Run directories: their layout, atomic writes, and reading a finished run back.
 
 A run directory holds ``config.json`` (everything needed to rerun it), ``result.json``,
-``curves.npz``, ``learning_curve.png``, ``run*.rrd`` when recording (``stopped*.rrd`` too where a recorded
-trial stopped early: :func:`npgpe.training.loop.train_chunk_alone`), and ``checkpoints/``.
+``curves.npz``, ``learning_curve.png``, ``run*.rrd`` when recording, and ``checkpoints/``.
 Every file is written whole or not at all (a temporary file, then ``os.replace``); a failed
 write is an ``OSError`` naming the file, and every file written before it stays intact. One process
 writes a run directory at a time (``writer_lock``), and ``--force`` keeps the previous run until the
@@ -123,7 +122,7 @@ def make_run_dir(out: Path) -> None:
 def _run_files(out: Path) -> list[Path]:
     """The files and folders of the run in ``out`` (others a user put there are not the run's)."""
     return [p for p in [out / name for name in (CONFIG, RESULT, CURVES, PLOT, CHECKPOINTS)] + sorted(out.glob("run*.rrd"))
-            + sorted(out.glob("stopped*.rrd")) if p.exists()]
+            if p.exists()]
 
 
 @contextlib.contextmanager

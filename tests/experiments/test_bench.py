@@ -403,6 +403,20 @@ def test_a_bench_stopped_after_its_first_cell_reports_it_and_names_the_cells_not
     assert "Not run yet" not in doc.read_text() and "| npg-u | 4 |" in doc.read_text()
 
 
+def test_a_refused_invocation_leaves_the_bench_spec_as_it_was(bench_dir, tmp_path, capsys):
+    """The spec written before the cells run is put back when the sweep refuses its input (an address
+    nothing listens on): the bench's report reads what it read before."""
+    import shutil
+
+    out = tmp_path / "bench"
+    shutil.copytree(bench_dir, out)
+    before = (out / "bench.json").read_bytes()
+    code = main(["bench", "--tasks", "crawler", "--methods", "npg-w", "--budget", "300", "--seeds", "2",
+                 "--out", str(out), "--address", "127.0.0.1:1", "--quiet"])
+    assert code == 2 and "127.0.0.1:1" in capsys.readouterr().err
+    assert (out / "bench.json").read_bytes() == before
+
+
 def test_runs_split_when_a_tenth_or_more_lie_on_each_side_of_the_stuck_line():
     line = scoring.STUCK
     assert scoring.STUCK == 0.05 and scoring.SPLIT_SHARE == 0.1

@@ -416,51 +416,53 @@ def test_a_signal_during_the_rerun_of_a_stopped_trial_stops_it_and_resume_loses_
         assert np.array_equal(np.array(resumed[key]), np.array(uninterrupted[key]), equal_nan=True), key
 
 
-def _recorded_rewards(path: Path) -> dict[int, dict[int, float]]:
-    """trial → {step: reward} of a recording, read back with RrdReader; each step at most once."""
+def _recorded_rewards(run_dir: Path) -> dict[int, dict[int, float]]:
+    """trial → {step: reward} of a run's recordings (run*.rrd), read back with RrdReader; each step of each
+    trial in at most one file."""
     from rerun.chunk import RrdReader
 
     rewards: dict[int, dict[int, float]] = {}
-    for chunk in RrdReader(path).stream():
-        entity = str(chunk.entity_path)
-        if chunk.is_static or not entity.endswith("/reward"):
-            continue
-        batch = chunk.to_record_batch()
-        trial = rewards.setdefault(int(entity.split("/")[2]), {})
-        for step, row in zip(batch.column("step").to_pylist(), batch.column("Scalars:scalars").to_pylist()):
-            assert step not in trial, f"{path.name}: step {step} of {entity} recorded twice"
-            trial[step] = row[0]
+    for path in sorted(run_dir.glob("run*.rrd")):
+        for chunk in RrdReader(path).stream():
+            entity = str(chunk.entity_path)
+            if chunk.is_static or not entity.endswith("/reward"):
+                continue
+            batch = chunk.to_record_batch()
+            trial = rewards.setdefault(int(entity.split("/")[2]), {})
+            for step, row in zip(batch.column("step").to_pylist(), batch.column("Scalars:scalars").to_pylist()):
+                assert step not in trial, f"{path.name}: step {step} of {entity} recorded twice"
+                trial[step] = row[0]
     return rewards
 
 
 @pytest.mark.parametrize("workers", [1, 3])
 def test_a_recording_covers_the_whole_run_of_its_trials_when_another_stops(tmp_path, workers):
-    """The rerun without the stopped trials is recorded, from step 0, as run.rrd: the recorded trial that
-    ran to the end is there for all 300 steps, its rewards those of the attempt that stopped, bit for bit,
-    as far as that attempt went; the recorded trial that stopped is kept in stopped.rrd, up to its stop.
-    The stop's reason names the run's trial, not its row in a worker's chunk."""
+    """Each rerun without a stopped trial records the steps after those recorded before it: the run's files
+    hold trial 0, which runs to the end, for all 300 steps, each once, with the rewards of trial 0 trained
+    alone (a run of one trial); trials 4 and 6, which stop (4 in the first attempt, 6 in the first rerun),
+    up to their stops. The stop's reason names the run's trial, not its row in a worker's chunk."""
     out = tmp_path / "run"
     result = runner.train(dict(task="crawler3", learner="vpg-w", steps=300, trials=8, seed=3000,
-                               hparams={"alpha": 10.0}, workers=workers, record=True, record_trials=[0, 4]), out)
+                               hparams={"alpha": 10.0}, workers=workers, record=True, record_trials=[0, 4, 6]), out)
     assert result["stopped_trials"] == [4, 6]
     assert any(f" of trial {k} is not finite" in result["stop_reason"] for k in (4, 6))
-    assert sorted(p.name for p in out.glob("*.rrd")) == ["run.rrd", "stopped.rrd"]
-    assert not (out / loop.RERUN_RECORDING).exists()
-    whole, stopped = _recorded_rewards(out / "run.rrd"), _recorded_rewards(out / "stopped.rrd")
-    assert set(whole) == {0} and sorted(whole[0]) == list(range(300))
-    assert set(stopped) == {0, 4} and 5 < len(stopped[4]) < 20 and sorted(stopped[4]) == list(range(len(stopped[4])))
-    assert stopped[0] == {t: whole[0][t] for t in stopped[0]}
-    curve = np.load(out / "curves.npz")["window_reward"]  # the learning curve agrees with the recording
-    assert np.isclose(np.mean([whole[0][t] for t in range(300)]), curve[0].mean())
+    assert sorted(p.name for p in out.glob("*.rrd")) == ["run-1.rrd", "run-2.rrd", "run.rrd"]
+    recorded = _recorded_rewards(out)
+    runner.train(dict(task="crawler3", learner="vpg-w", steps=300, trials=1, seed=3000, hparams={"alpha": 10.0},
+                      workers=1, record=True), tmp_path / "alone")
+    assert sorted(recorded[0]) == list(range(300)) and recorded[0] == _recorded_rewards(tmp_path / "alone")[0]
+    four, six = sorted(recorded[4]), sorted(recorded[6])
+    assert four == list(range(len(four))) and six == list(range(len(six))) and 5 < len(four) < len(six) < 100
+    assert {t: recorded[0][t] for t in six} != recorded[6]  # three trials, not one recorded thrice
 
 
 def test_a_resumed_recording_after_a_stopped_rerun_records_each_step_once(tmp_path, monkeypatch):
-    """A stop signal in the rerun, then --resume: the first attempt resumes from its checkpoint (step 5)
-    and its trial 4 stops again, and the rerun's recording replaces the earlier files, so the run's
-    recording holds steps 0–299 of trial 0 once each (before, steps 5 to the stop were in run.rrd and
-    run-1.rrd both), equal to those of a run that was not interrupted."""
+    """A stop signal in the rerun, then --resume: the first attempt resumes from its checkpoint (step 5) and
+    its trial 4 stops again, then the rerun trains again; each records only the steps after those already
+    recorded, so the run's files hold each step of trials 0 and 4 once (before, the steps from 5 to the
+    stop were recorded twice), and the rewards of a run that was not interrupted."""
     config = dict(task="crawler3", learner="vpg-w", steps=300, trials=8, seed=3000, hparams={"alpha": 10.0},
-                  workers=1, checkpoint_every=5, record=True)
+                  workers=1, checkpoint_every=5, record=True, record_trials=[0, 4])
     runner.train(config, tmp_path / "whole")
     real, calls = loop.train_chunk, []
 
@@ -473,11 +475,9 @@ def test_a_resumed_recording_after_a_stopped_rerun_records_each_step_once(tmp_pa
     with pytest.raises(Interrupted):
         runner.train(config, tmp_path / "run")
     monkeypatch.undo()
-    assert sorted(p.name for p in (tmp_path / "run").glob("*.rrd")) == ["run.rrd"]  # the rerun's is discarded
     runner.train(config, tmp_path / "run", resume=True)
-    assert sorted(p.name for p in (tmp_path / "run").glob("*.rrd")) == ["run.rrd"]
-    resumed, whole = _recorded_rewards(tmp_path / "run" / "run.rrd"), _recorded_rewards(tmp_path / "whole" / "run.rrd")
-    assert sorted(resumed[0]) == list(range(300)) and resumed == whole
+    resumed, whole = _recorded_rewards(tmp_path / "run"), _recorded_rewards(tmp_path / "whole")
+    assert sorted(resumed[0]) == list(range(300)) and resumed == whole and len(whole[4]) < 20
 
 
 def test_a_signal_during_a_rerun_without_checkpoints_says_the_run_starts_over(tmp_path, monkeypatch, capsys):
