@@ -456,14 +456,8 @@ def test_a_recording_covers_the_whole_run_of_its_trials_when_another_stops(tmp_p
     assert {t: recorded[0][t] for t in six} != recorded[6]  # three trials, not one recorded thrice
 
 
-def test_a_resumed_recording_after_a_stopped_rerun_records_each_step_once(tmp_path, monkeypatch):
-    """A stop signal in the rerun, then --resume: the first attempt resumes from its checkpoint (step 5) and
-    its trial 4 stops again, then the rerun trains again; each records only the steps after those already
-    recorded, so the run's files hold each step of trials 0 and 4 once (before, the steps from 5 to the
-    stop were recorded twice), and the rewards of a run that was not interrupted."""
-    config = dict(task="crawler3", learner="vpg-w", steps=300, trials=8, seed=3000, hparams={"alpha": 10.0},
-                  workers=1, checkpoint_every=5, record=True, record_trials=[0, 4])
-    runner.train(config, tmp_path / "whole")
+def _signal_in_the_last_rerun(monkeypatch) -> None:
+    """SIGTERM at step 50 of the third train_chunk call: the last rerun of the diverging crawler3 run."""
     real, calls = loop.train_chunk, []
 
     def signalled(plan, index=0, run_dir=None, resume=False, progress=None, callbacks=(), catch_stop=None):
@@ -472,6 +466,17 @@ def test_a_resumed_recording_after_a_stopped_rerun_records_each_step_once(tmp_pa
         return real(plan, index, run_dir, resume, progress, [*callbacks, *more], catch_stop)
 
     monkeypatch.setattr(loop, "train_chunk", signalled)
+
+
+def test_a_resumed_recording_after_a_stopped_rerun_records_each_step_once(tmp_path, monkeypatch):
+    """A stop signal in the rerun, then --resume: the first attempt resumes from its checkpoint (step 5) and
+    its trial 4 stops again, then the rerun trains again; each records only the steps after those already
+    recorded, so the run's files hold each step of trials 0 and 4 once (before, the steps from 5 to the
+    stop were recorded twice), and the rewards of a run that was not interrupted."""
+    config = dict(task="crawler3", learner="vpg-w", steps=300, trials=8, seed=3000, hparams={"alpha": 10.0},
+                  workers=1, checkpoint_every=5, record=True, record_trials=[0, 4])
+    runner.train(config, tmp_path / "whole")
+    _signal_in_the_last_rerun(monkeypatch)
     with pytest.raises(Interrupted):
         runner.train(config, tmp_path / "run")
     monkeypatch.undo()
@@ -483,14 +488,7 @@ def test_a_resumed_recording_after_a_stopped_rerun_records_each_step_once(tmp_pa
 def test_a_signal_during_a_rerun_without_checkpoints_says_the_run_starts_over(tmp_path, monkeypatch, capsys):
     """Without --checkpoint-every there is no checkpoint to resume from when the stop comes in a rerun: the
     line says so (exit 128 + signal) instead of offering a --resume that would be refused."""
-    real, calls = loop.train_chunk, []
-
-    def signalled(plan, index=0, run_dir=None, resume=False, progress=None, callbacks=(), catch_stop=None):
-        calls.append(plan.chunks[index])
-        more = [_SignalAt(signal.SIGTERM, 50)] if len(calls) == 3 else []
-        return real(plan, index, run_dir, resume, progress, [*callbacks, *more], catch_stop)
-
-    monkeypatch.setattr(loop, "train_chunk", signalled)
+    _signal_in_the_last_rerun(monkeypatch)
     code = main(["train", "--task", "crawler3", "--learner", "vpg-w", "--steps", "300", "--trials", "8", "--seed",
                  "3000", "--set", "alpha=10", "--workers", "1", "--quiet", "--out", str(tmp_path / "run")])
     line = _one_line(capsys.readouterr().err)
