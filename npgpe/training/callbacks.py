@@ -68,25 +68,31 @@ class Recording(Callback):
         self.run_dir, self.rows, self.trials, self.recorder = Path(run_dir), rows, trials, None
 
     def on_start(self, chunk, start: int) -> None:
-        from npgpe.recording import Recorder
         from npgpe.recording.recorder import recorded_until
 
-        config, batch, controller = chunk.plan.config, chunk.batch, chunk.plan.controller
-        trials = list(config.record_trials) if self.trials is None else self.trials
-        existing = sorted(self.run_dir.glob("run*.rrd"))
-        recorded = recorded_until(existing)
+        self.trials = list(chunk.plan.config.record_trials) if self.trials is None else self.trials
+        recorded = recorded_until(sorted(self.run_dir.glob("run*.rrd")))
         # each recorded trial's earlier files end at the same step (they are recorded together)
-        self.after = min((recorded.get(k, -1) for k in trials), default=-1)
+        self.after = min((recorded.get(k, -1) for k in self.trials), default=-1)
+        self.every = chunk.plan.config.record_every
+
+    def _open(self, chunk) -> None:
+        """The recorder, at the first step to record (an attempt with none writes no file)."""
+        from npgpe.recording import Recorder
+
+        config, batch, controller = chunk.plan.config, chunk.batch, chunk.plan.controller
+        existing = sorted(self.run_dir.glob("run*.rrd"))
         path = self.run_dir / ("run.rrd" if not existing else f"run-{len(existing)}.rrd")
-        self.every = config.record_every
         self.recorder = Recorder(path, recording_id=f"npgpe-{config.task}-{config.learner}-seed{config.seed}",
-                                 model=batch.model, trials=trials, joint_names=batch.joint_names,
+                                 model=batch.model, trials=self.trials, joint_names=batch.joint_names,
                                  param_shape=(controller.n_controls, controller.n_state),
                                  exploration_scale_of=chunk.learner.exploration_scale)
 
     def on_step(self, chunk, t, s, u, r) -> None:
         if t % self.every or t <= self.after:
             return
+        if self.recorder is None:
+            self._open(chunk)
         rows, batch = self.rows, chunk.batch
         xpos, xquat = batch.body_poses(rows)
         self.recorder.log_step(t, batch.sim_time, joint_angles=batch.joint_angles()[rows],
@@ -95,7 +101,8 @@ class Recording(Callback):
                                theta=chunk.learner.theta[rows], body_pos=xpos, body_quat=xquat)
 
     def on_checkpoint(self, chunk, step: int) -> None:
-        self.recorder.flush()
+        if self.recorder is not None:
+            self.recorder.flush()
 
     def on_end(self, chunk) -> None:
         if self.recorder is not None:
