@@ -211,7 +211,7 @@ def _write_invocation(out: Path, previous, report, chosen_tasks, chosen, chosen_
         spec.update(split_runs=split_runs, split=list(split))
     if pending:
         spec["pending"] = pending
-    untuned = [t for t in chosen_tasks if t not in hparams] if report is None else report.get("untuned")
+    untuned = [t for t in chosen_tasks if t not in hparams]
     if untuned:  # tasks whose cells ran the registered defaults: the table had none for them
         spec["untuned_tasks"] = untuned
     write_json(out / BENCH_FILE, spec)

@@ -91,18 +91,9 @@ def _log_tail(log: Any) -> str:
 def _last_step(paths: Sequence[str | os.PathLike]) -> int | None:
     """The largest ``step`` time in the files (``None`` without that timeline): the viewer
     has loaded the run once its ``step`` timeline reaches it."""
-    import pyarrow.compute as pc
-    from rerun.chunk import RrdReader
+    from npgpe.recording.recorder import recorded_until
 
-    tops = []
-    for path in paths:
-        for chunk in RrdReader(path).stream():
-            if not chunk.is_static:
-                batch = chunk.to_record_batch()
-                if "step" in batch.schema.names:
-                    tops.append(pc.max(batch.column("step")).as_py())
-    tops = [int(t) for t in tops if t is not None]
-    return max(tops) if tops else None
+    return max(recorded_until(paths).values(), default=None)
 
 
 def _feed(pipe: Any, paths: Sequence[str | os.PathLike]) -> None:

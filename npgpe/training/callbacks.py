@@ -58,32 +58,32 @@ class Progress(Callback):
 
 
 class Recording(Callback):
-    """Records the chunk's ``record_trials`` (the chunk's rows ``rows``) every ``record_every`` steps to
-    ``run.rrd`` in the run directory, through :class:`npgpe.recording.Recorder`. Where the directory holds
-    recordings already (a resumed run, or the rerun of a chunk whose trial stopped, which trains again
-    from step 0), it writes ``run-N.rrd`` and only the steps after those recorded for its trials, so that
-    the run's files, opened together, hold each step of each recorded trial once."""
+    """Records the trials ``trials`` of the chunk every ``record_every`` steps to ``run.rrd`` in the run
+    directory, through :class:`npgpe.recording.Recorder`. Where the directory holds recordings already (a
+    resumed run, or the rerun of a chunk whose trial stopped, which trains again from step 0), it writes
+    ``run-N.rrd`` and only the steps after those recorded for its trials, so that the run's files, opened
+    together, hold each step of each recorded trial once; an attempt with no such step writes no file."""
 
-    def __init__(self, run_dir: Path, rows: list[int], trials: list[int] | None = None):
-        self.run_dir, self.rows, self.trials, self.recorder = Path(run_dir), rows, trials, None
+    def __init__(self, run_dir: Path, trials: list[int]):
+        self.run_dir, self.trials, self.recorder = Path(run_dir), list(trials), None
 
     def on_start(self, chunk, start: int) -> None:
         from npgpe.recording.recorder import recorded_until
 
-        self.trials = list(chunk.plan.config.record_trials) if self.trials is None else self.trials
-        recorded = recorded_until(sorted(self.run_dir.glob("run*.rrd")))
+        self.rows = [chunk.trials.index(k) for k in self.trials]
+        existing = sorted(self.run_dir.glob("run*.rrd"))
+        recorded = recorded_until(existing)
         # each recorded trial's earlier files end at the same step (they are recorded together)
         self.after = min((recorded.get(k, -1) for k in self.trials), default=-1)
+        self.path = self.run_dir / ("run.rrd" if not existing else f"run-{len(existing)}.rrd")
         self.every = chunk.plan.config.record_every
 
     def _open(self, chunk) -> None:
-        """The recorder, at the first step to record (an attempt with none writes no file)."""
+        """The recorder, at the first step to record."""
         from npgpe.recording import Recorder
 
         config, batch, controller = chunk.plan.config, chunk.batch, chunk.plan.controller
-        existing = sorted(self.run_dir.glob("run*.rrd"))
-        path = self.run_dir / ("run.rrd" if not existing else f"run-{len(existing)}.rrd")
-        self.recorder = Recorder(path, recording_id=f"npgpe-{config.task}-{config.learner}-seed{config.seed}",
+        self.recorder = Recorder(self.path, recording_id=f"npgpe-{config.task}-{config.learner}-seed{config.seed}",
                                  model=batch.model, trials=self.trials, joint_names=batch.joint_names,
                                  param_shape=(controller.n_controls, controller.n_state),
                                  exploration_scale_of=chunk.learner.exploration_scale)

@@ -279,7 +279,7 @@ def train_chunk_alone(plan: Plan, index: int = 0, run_dir: Path | None = None, r
     workers. The chunk's results as parts: each stopped trial's own (its curve up to the stop, NaN
     scores), then the rest. A stop signal during such a rerun stops it after its current step, and the
     chunk is "interrupted" at the step its checkpoint holds (0: none), where a resume starts: it meets the
-    same stop and trains the same rerun again. A recording goes on in the rerun (:func:`_rerun_recording`)."""
+    same stop and trains the same rerun again. A recording goes on in the rerun (:class:`Recording`)."""
     part = train_chunk(plan, index, run_dir, resume, progress)
     parts = []
     while "interrupted" not in part and part["stopped"]:
@@ -292,7 +292,7 @@ def train_chunk_alone(plan: Plan, index: int = 0, run_dir: Path | None = None, r
         rest = replace(plan, chunks=(tuple(k for k in trials if k != int(stopped)),))
         spent = part["train_seconds"]
         if STOP.signum is None:  # else a stop came as the last one ended (the next catching would forget it)
-            recording = _rerun_recording(plan, index, run_dir, rest.chunks[0])
+            recording = _recording(plan.config, index, run_dir, rest.chunks[0])
             part = train_chunk(rest, 0, None, False, progress, [] if recording is None else [recording],
                                catch_stop=run_dir is not None)
         if STOP.signum is not None or "interrupted" in part:
@@ -301,15 +301,11 @@ def train_chunk_alone(plan: Plan, index: int = 0, run_dir: Path | None = None, r
     return [*parts, part]
 
 
-def _rerun_recording(plan: Plan, index: int, run_dir: Path | None, rest: tuple[int, ...]) -> Recording | None:
-    """The recording of a rerun, of the recorded trials still in it: it goes on after the steps the attempt
-    before it recorded (the same numbers, bit for bit), to the rerun's end. None when the run records
-    nothing here (or none of its recorded trials is left)."""
-    config = plan.config
-    kept = [k for k in config.record_trials if k in rest]
-    if not (config.record and index == 0 and run_dir is not None and kept):
-        return None
-    return Recording(run_dir, [rest.index(k) for k in kept], trials=kept)
+def _recording(config: RunConfig, index: int, run_dir: Path | None, trials) -> Recording | None:
+    """The recording of a chunk's attempt (the first, or a rerun): of the run's recorded trials that are in
+    it. None when the run records nothing here (no run directory, not chunk 0, or none of them left)."""
+    kept = [k for k in config.record_trials if k in trials]
+    return Recording(run_dir, kept) if config.record and index == 0 and run_dir is not None and kept else None
 
 
 def _checkpointed_step(plan: Plan, index: int, run_dir: Path | None) -> int:
@@ -331,8 +327,9 @@ def _train_chunk(plan, index, run_dir, resume, progress, callbacks, catch_stop) 
     checkpoints = Checkpoints(config, index, run_dir) if run_dir is not None else None
     start = chunk.restore(checkpoints) if resume and checkpoints.path.exists() else 0
     callbacks = list(callbacks)
-    if config.record and index == 0 and run_dir is not None:
-        callbacks.insert(0, Recording(run_dir, [chunk.trials.index(k) for k in config.record_trials]))
+    recording = _recording(config, index, run_dir, chunk.trials)
+    if recording is not None:
+        callbacks.insert(0, recording)
     if progress is not None:
         callbacks.append(Progress(progress))
 
