@@ -16,7 +16,11 @@ recording/ (rerun), cli/. docs/DESIGN.md walks through them.
 Importing it registers a gymnasium environment per task (``npgpe/Crawler-v0``, ...).
 """
 
-from npgpe import _moved, algorithms, controllers
+from npgpe import _kernels
+
+_kernels.pin()  # before anything loads NumPy: the same SIMD kernels on every x86-64 CPU (npgpe/_kernels.py)
+
+from npgpe import _moved, algorithms, controllers  # noqa: E402
 from npgpe.algorithms import (CholeskyGaussian, DiagonalGaussian, DivergedError, Hparams, Learner, learner_names,
                               make_learner, register_learner)
 from npgpe.integrations import gymnasium as _gymnasium

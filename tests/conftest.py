@@ -9,6 +9,7 @@ import time
 import warnings
 from pathlib import Path
 
+import npgpe  # noqa: F401, I001  (before numpy: npgpe._kernels loads the same SIMD kernels on every CPU)
 import numpy as np
 import pytest
 

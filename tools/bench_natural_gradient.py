@@ -49,6 +49,7 @@ import time  # noqa: E402
 import timeit  # noqa: E402
 from pathlib import Path  # noqa: E402
 
+import npgpe  # noqa: E402, F401, I001  (before numpy: npgpe._kernels loads the same SIMD kernels on every CPU)
 import numpy as np  # noqa: E402
 
 from npgpe.algorithms.distributions import (CholeskyGaussian, flatten_cholesky, natural_cholesky_gradient,  # noqa: E402

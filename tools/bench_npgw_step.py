@@ -24,6 +24,7 @@ import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
+import npgpe  # noqa: E402, F401, I001  (before numpy: npgpe._kernels loads the same SIMD kernels on every CPU)
 import numpy as np  # noqa: E402
 
 from npgpe.algorithms import compiled, make_learner  # noqa: E402

@@ -16,6 +16,7 @@ import sys
 import time
 from pathlib import Path
 
+import npgpe  # noqa: F401, I001  (before numpy: npgpe._kernels loads the same SIMD kernels on every CPU)
 import numpy as np
 
 import gymnasium as gym

@@ -37,6 +37,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import npgpe  # noqa: F401, I001  (before numpy: npgpe._kernels loads the same SIMD kernels on every CPU)
 import mujoco
 import numpy as np
 from mujoco import rollout

@@ -15,6 +15,7 @@ import argparse
 import json
 from pathlib import Path
 
+import npgpe  # noqa: F401, I001  (before numpy: npgpe._kernels loads the same SIMD kernels on every CPU)
 import numpy as np
 
 import npgpe

@@ -24,6 +24,7 @@ import json
 import sys
 import time
 
+import npgpe  # noqa: F401, I001  (before numpy: npgpe._kernels loads the same SIMD kernels on every CPU)
 import mujoco
 import numpy as np
 

@@ -34,6 +34,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+import npgpe  # noqa: F401, I001  (before numpy: npgpe._kernels loads the same SIMD kernels on every CPU)
 import numpy as np
 
 from npgpe.algorithms import DivergedError

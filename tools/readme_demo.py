@@ -21,6 +21,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import npgpe  # noqa: F401, I001  (before numpy: npgpe._kernels loads the same SIMD kernels on every CPU)
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]

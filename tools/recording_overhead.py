@@ -13,6 +13,7 @@ import os
 import tempfile
 import time
 
+import npgpe  # noqa: F401, I001  (before numpy: npgpe._kernels loads the same SIMD kernels on every CPU)
 import mujoco
 import numpy as np
 

@@ -31,6 +31,7 @@ import platform
 import time
 from pathlib import Path
 
+import npgpe  # noqa: F401, I001  (before numpy: npgpe._kernels loads the same SIMD kernels on every CPU)
 import numpy as np
 
 from npgpe.experiments import sweep

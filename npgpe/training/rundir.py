@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from npgpe import _kernels
 from npgpe.training.config import RunConfig, as_config, controller_for, current_keys
 from npgpe.training.normaliser import apply as apply_normaliser
 from npgpe.training.writer_lock import LOCK_FILE
@@ -87,6 +88,7 @@ def versions() -> dict[str, str]:
             found[name] = metadata.version(name)
         except metadata.PackageNotFoundError:
             found[name] = "unknown"
+    found["kernels"] = _kernels.state()  # "avx2": numbers reproducible bit for bit on any x86-64 CPU with AVX2
     return found
 
 

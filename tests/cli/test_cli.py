@@ -140,7 +140,7 @@ def test_result_fields_and_outputs(tmp_path):
                 "final_average_reward_per_trial", "greedy_average_reward", "final_mean_params",
                 "wall_seconds", "trial_steps_per_second", "diverged", "versions"):
         assert key in result, key
-    assert set(result["versions"]) == {"mujoco", "dm_control", "rerun-sdk", "numpy", "npgpe"}
+    assert set(result["versions"]) == {"mujoco", "dm_control", "rerun-sdk", "numpy", "npgpe", "kernels"}
     assert len(result["final_average_reward_per_trial"]) == 3
     assert result["final_average_reward"] == pytest.approx(np.mean(result["final_average_reward_per_trial"]))
     with np.load(out / "curves.npz") as curves:
