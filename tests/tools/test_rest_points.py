@@ -1,0 +1,134 @@
+"""tools/rest_points.py: the rest points q* = σ(A q* + b) of the crawler's controller, checked against a
+one-dimensional reduction of the same equations and a finite-difference Jacobian; the physics check
+against the run's own greedy speed and a controller whose only rest point is stable."""
+
+from __future__ import annotations
+
+import importlib.util
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import npgpe
+
+ROOT = Path(__file__).resolve().parents[2]
+spec = importlib.util.spec_from_file_location("rest_points", ROOT / "tools" / "rest_points.py")
+rest_points = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(rest_points)
+
+
+def _sigma(z):
+    return 1.0 / (1.0 + np.exp(-z))
+
+
+def _roots_by_reduction(w: np.ndarray) -> list[np.ndarray]:
+    """m = 2, in the activations z = A q + b: the first equation gives q2 from z1,
+    q2 = (z1 − a11 σ(z1) − b1) / a12, the second z2 = a21 σ(z1) + a22 q2 + b2, and the rest points are the
+    roots of g(z1) = σ(z2) − q2 (none with q2 outside (0, 1), where σ cannot reach): its sign changes
+    along z1, refined by bisection."""
+    (a11, a12, b1), (a21, a22, b2) = w.reshape(2, 3)
+
+    def q2_of(z1):
+        return (z1 - a11 * _sigma(z1) - b1) / a12
+
+    def g(z1):
+        q2 = q2_of(z1)
+        return _sigma(a21 * _sigma(z1) + a22 * q2 + b2) - q2
+
+    bound = abs(a11) + abs(a12) + abs(b1)
+    z1 = np.linspace(-bound - 1, bound + 1, 400_001)  # z1 = a11 q1 + a12 q2 + b1 is bounded
+    v = g(z1)
+    roots = []
+    for i in np.flatnonzero(np.sign(v[:-1]) != np.sign(v[1:])):
+        lo, hi = z1[i], z1[i + 1]
+        for _ in range(80):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if np.sign(g(mid)) == np.sign(g(lo)) else (lo, mid)
+        roots.append(np.array([_sigma(lo), q2_of(lo)]))
+    return roots
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_rest_points_equal_an_independent_reduction(seed):
+    rng = np.random.default_rng(seed)
+    w = rng.normal(0.0, [8.0, 8.0, 4.0, 8.0, 8.0, 4.0])  # the size of trained crawler weights
+    found = rest_points.rest_points(w, 2)
+    expected = _roots_by_reduction(w)
+    assert len(found) == len(expected) >= 1, (found, expected)
+    for point, q in zip(found, sorted(expected, key=tuple)):
+        assert np.allclose(point["q"], q, atol=1e-7)
+
+
+def test_several_rest_points_are_all_found():
+    # self-exciting units (a_ii = 12, b_i = −6): three rest points per axis, nine in all
+    w = np.array([12.0, 0.0, -6.0, 0.0, 12.0, -6.0])
+    found = rest_points.rest_points(w, 2)
+    assert len(found) == 9
+    assert sum(p["stable"] for p in found) == 4  # the corners; the centre and the edges' middles are not
+
+
+@pytest.mark.parametrize("m, seed", [(2, 0), (2, 5), (3, 1), (3, 7)])
+def test_eigenvalues_are_those_of_the_maps_finite_difference_jacobian(m, seed):
+    rng = np.random.default_rng(100 + seed)
+    w = rng.normal(0.0, 6.0, m * (m + 1))
+    a, b = w.reshape(m, m + 1)[:, :m], w.reshape(m, m + 1)[:, m]
+    for point in rest_points.rest_points(w, m, grid=5):
+        q = np.array(point["q"])
+        assert np.allclose(_sigma(a @ q + b), q, atol=1e-10)
+        h = 1e-6
+        jac = np.column_stack([(_sigma(a @ (q + h * e) + b) - _sigma(a @ (q - h * e) + b)) / (2 * h)
+                               for e in np.eye(m)])
+        eig = np.linalg.eigvals(jac)
+        got = np.array([complex(re, im) for re, im in point["eigenvalues"]])
+        assert np.allclose(sorted(abs(eig)), sorted(abs(got)), rtol=1e-5, atol=1e-8)
+        assert point["rho"] == pytest.approx(max(abs(eig)), rel=1e-5, abs=1e-8)
+        assert point["stable"] == (max(abs(eig)) < 1)
+
+
+def _tool(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(ROOT / "tools" / "rest_points.py"), *args], cwd=ROOT,
+                          capture_output=True, text=True, timeout=300)
+
+
+def test_physics_from_reset_is_the_runs_greedy_speed_and_a_constant_controller_stays(tmp_path):
+    result = npgpe.train({"task": "crawler", "learner": "npg-u", "steps": 300, "trials": 2, "seed": 3,
+                          "greedy_steps": 60}, out=tmp_path / "run")
+    out = _tool(str(tmp_path / "run"), "--steps", "60", "--count", "60", "--grid", "11",
+                "--out", str(tmp_path / "r.json"))
+    assert out.returncode == 0, out.stderr
+    import json
+    thetas = json.loads((tmp_path / "r.json").read_text())["thetas"]
+    for k, theta in enumerate(thetas):
+        assert theta["from_reset"] == pytest.approx(result["greedy_average_reward_per_trial"][k], rel=1e-9, abs=1e-12)
+        assert len(theta["rest_points"]) >= 1
+    # a constant controller (A = 0): its one rest point is its output, with J = 0; the robot stays there
+    q0 = np.array([0.3, 0.7])
+    w = np.array([0.0, 0.0, np.log(q0[0] / (1 - q0[0])), 0.0, 0.0, np.log(q0[1] / (1 - q0[1]))])
+    (point,) = rest_points.rest_points(w, 2)
+    assert np.allclose(point["q"], q0) and point["rho"] == 0.0 and point["stable"]
+    speed, motion = rest_points.rest_speeds("crawler", [(w, q0)], 0, 10, 50, 50)
+    assert abs(speed[0]) < 1e-4 and motion[0] < rest_points.STILL_JOINTS / 10
+
+
+@pytest.mark.parametrize("args, words", [(["--count", "0"], "--count"), ([], "does not exist")])
+def test_bad_input_is_one_line(tmp_path, args, words):
+    out = _tool(str(tmp_path / "missing"), *args)
+    assert out.returncode == 2 and words in out.stderr and len(out.stderr.strip().splitlines()) == 1, out.stderr
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_measured_rest_points_with_an_ideal_servo_are_the_exact_ones(seed):
+    # a servo map that is the identity (bilinear interpolation reproduces it exactly): the lattice search
+    # on u = ψ(T(u)) with finite-difference T' must find what Newton's method on z = A σ(z) + b finds
+    w = np.random.default_rng(50 + seed).normal(0.0, [8.0, 8.0, 4.0, 8.0, 8.0, 4.0])
+    g = np.linspace(0.0, 1.0, 21)
+    identity = np.stack(np.meshgrid(g, g, indexing="ij"), axis=-1)
+    exact = rest_points.rest_points(w, 2)
+    measured = rest_points.rest_points_measured(w, identity)
+    assert len(measured) == len(exact) >= 1
+    for m, e in zip(measured, exact):
+        assert np.allclose(m["u"], e["q"], atol=1e-8) and np.allclose(m["q"], e["q"], atol=1e-8)
+        assert m["rho"] == pytest.approx(e["rho"], rel=1e-5) and m["stable"] == e["stable"]
