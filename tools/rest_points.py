@@ -30,6 +30,7 @@ it *stays* when its joints move by less than 0.01 of their range per step on ave
     python tools/rest_points.py runs/demo [--settle 20] [--kick-steps 5] [--kick-std 0.02] [--steps 300]
         [--count 200] [--grid 51] [--along E] [--out F.json]
     python tools/rest_points.py docs/results/falls/frozen/2027-85.json
+    python tools/rest_points.py docs/results/crawler_optimum.json
 """
 
 from __future__ import annotations
@@ -45,6 +46,9 @@ import numpy as np
 
 import tasks
 from npgpe.training import controller_for, load_run, trial_generators
+
+#: m/s: a greedy controller that crawls (the README's line for "every trial crawling").
+CRAWLS = 0.15
 
 #: A robot whose normalised joint angles change by less than this per agent step on average stands still
 #: (its arm at rest; a shuffle in place moves the joints and not the torso).
@@ -195,16 +199,29 @@ def rest_speeds(task: str, rows: list[tuple[np.ndarray, np.ndarray | None]], see
     return total / count, motion / count
 
 
-def summary(thetas: list[dict]) -> dict:
-    """Counts over the θ's: with a stable rest point or not, against starting from the reset (joints
-    moving by 0.01 or more per step) or resting; and the spectral radii of the exceptions."""
+def summary(thetas: list[dict], control_period: float) -> dict:
+    """Counts over the θ's: with a stable rest point or not, against starting from the reset (its joints
+    moving by 0.01 or more of their range per step; a shuffle in place counts) or resting, and against
+    crawling from the reset (CRAWLS m/s or faster, the README's line); and which θ's break the pattern."""
     stable = [any(p["stable"] for p in t["rest_points"]) for t in thetas]
     starts = [t["from_reset_motion"] >= STILL_JOINTS for t in thetas]
-    table = {f"{'stable' if a else 'unstable'}_{'starts' if b else 'rests'}":
-             sum(1 for x, y in zip(stable, starts) if x == a and y == b) for a in (True, False) for b in (True, False)}
-    out = {"thetas": len(thetas), "with_stable_rest_point": sum(stable), **table,
-           "rho_of_unstable_that_rest": [min(p["rho"] for p in t["rest_points"])
-                                         for t, x, y in zip(thetas, stable, starts) if not x and not y]}
+    crawls = [t["from_reset"] / control_period >= CRAWLS for t in thetas]
+
+    def table(outcome, yes, no):
+        return {f"{'stable' if a else 'unstable'}_{yes if b else no}":
+                sum(1 for x, y in zip(stable, outcome) if x == a and y == b)
+                for a in (True, False) for b in (True, False)}
+
+    def rho(t):
+        return min(p["rho"] for p in t["rest_points"])
+
+    out = {"thetas": len(thetas), "with_stable_rest_point": sum(stable), **table(starts, "starts", "rests"),
+           **table(crawls, "crawls", "does_not_crawl"),
+           "unstable_that_rest": [[t["label"], rho(t)] for t, x, y in zip(thetas, stable, starts) if not x and not y],
+           "unstable_that_do_not_crawl": [[t["label"], rho(t), t["from_reset"]]
+                                          for t, x, y in zip(thetas, stable, crawls) if not x and not y],
+           "stable_that_start": [[t["label"], rho(t), t["from_reset"]]
+                                 for t, x, y in zip(thetas, stable, starts) if x and y]}
     if all("final" in t for t in thetas):
         final = np.array([t["final"] for t in thetas])
         edges = np.quantile(final, [0.25, 0.5, 0.75])
@@ -216,7 +233,7 @@ def summary(thetas: list[dict]) -> dict:
 
 
 def _thetas(path: Path) -> tuple[str, int, list[dict]]:
-    """(task, seed, [{label, w, ...}]) of a run directory or a frozen-falls JSON."""
+    """(task, seed, [{label, w, ...}]) of a run directory, a frozen-falls JSON or a crawler-optimum JSON."""
     if not path.exists():
         raise ValueError(f"{path} does not exist")
     if path.is_dir():
@@ -231,8 +248,11 @@ def _thetas(path: Path) -> tuple[str, int, list[dict]]:
              **({"final": float(final[k])} if final is not None else {})}
             for k, p in enumerate(params)]
     data = json.loads(path.read_text())
-    if "thetas" not in data or "trial" not in data:
-        raise ValueError(f"{path} is neither a crawler run directory nor a tools/frozen_falls.py result")
+    if isinstance(data, dict) and "best_params" in data:  # tools/crawler_optimum.py's result
+        return "crawler", 0, [{"label": "optimum", "w": np.asarray(data["best_params"], dtype=float)}]
+    if not isinstance(data, dict) or "thetas" not in data or "trial" not in data:
+        raise ValueError(f"{path} is neither a crawler run directory, a tools/frozen_falls.py result nor a "
+                         "tools/crawler_optimum.py result")
     m = 2
     return "crawler", 0, [{"label": f"trial {data['trial']}, {t['held']}", "w": np.asarray(t["theta"][:m * (m + 1)]),
                            "stopped": f"{t['stopped']} of {len(t['stopped_in_window'])}"} for t in data["thetas"]]
@@ -240,7 +260,8 @@ def _thetas(path: Path) -> tuple[str, int, list[dict]]:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("source", type=Path, help="a crawler run directory or a tools/frozen_falls.py JSON")
+    parser.add_argument("source", type=Path, help="a crawler run directory, a tools/frozen_falls.py JSON or "
+                                                  "docs/results/crawler_optimum.json")
     parser.add_argument("--settle", type=int, default=20)
     parser.add_argument("--steps", type=int, default=300)
     parser.add_argument("--count", type=int, default=200)
@@ -296,23 +317,26 @@ def main(argv=None) -> int:
               f" | {points}")
     if args.along:
         run = load_run(args.source)
-        path, steps = run.curves["param_path"], run.curves["steps"]
-        for k, theta in enumerate(thetas):
+        path, steps, reward = run.curves["param_path"], run.curves["steps"], run.curves["window_reward"]
+        for k, theta in enumerate(thetas):  # [step, stable rest point?, the window's reward while exploring]
             theta["stable_along_training"] = [
-                [int(steps[t]), any(p["stable"] for p in rest_points_measured(path[k, t], table))]
+                [int(steps[t]), any(p["stable"] for p in rest_points_measured(path[k, t], table)), float(reward[k, t])]
                 for t in range(0, path.shape[1], args.along)]
             print(f"{theta['label']}: stable rest point along training (every {args.along} path points): "
-                  + "".join("S" if s else "." for _, s in theta["stable_along_training"]))
-    counts = summary(thetas)
-    print(" ".join(f"{k} {v}" for k, v in counts.items() if k != "final_quartiles"))
+                  + "".join("S" if s else "." for _, s, _ in theta["stable_along_training"]))
+    counts = summary(thetas, tasks.get(task).control_period)
+    print(" ".join(f"{k} {v}" for k, v in counts.items() if isinstance(v, int)))
     if args.out is not None:
         command = "python tools/rest_points.py " + " ".join(argv if argv is not None else sys.argv[1:])
         out = {"summary": counts, "command": command,
                "source": str(args.source), "task": task, "settle": args.settle, "steps": args.steps,
                "count": args.count, "grid": args.grid, "kick_steps": args.kick_steps, "kick_std": args.kick_std,
+               "servo_map": np.round(table, 6).tolist(),
                "thetas": [{k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in t.items()} for t in thetas]}
+        text = json.dumps({**out, "servo_map": "SERVO_MAP"}, indent=1)  # the map on one line: 5 202 numbers
+        text = text.replace('"SERVO_MAP"', json.dumps(out["servo_map"], separators=(",", ":")))
         tmp = args.out.with_suffix(args.out.suffix + ".tmp")
-        tmp.write_text(json.dumps(out, indent=1))
+        tmp.write_text(text)
         tmp.replace(args.out)
     return 0
 

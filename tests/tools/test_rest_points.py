@@ -132,3 +132,66 @@ def test_measured_rest_points_with_an_ideal_servo_are_the_exact_ones(seed):
     for m, e in zip(measured, exact):
         assert np.allclose(m["u"], e["q"], atol=1e-8) and np.allclose(m["q"], e["q"], atol=1e-8)
         assert m["rho"] == pytest.approx(e["rho"], rel=1e-5) and m["stable"] == e["stable"]
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_measured_rest_points_with_an_affine_servo_are_those_of_the_composed_controller(seed):
+    # T(u) = M u + c (bilinear interpolation reproduces it exactly), M not symmetric: u* = σ(A T(u*) + b)
+    # is the ideal-servo rest point of A' = A M, b' = A c + b, and J = diag(u(1 − u)) A M, so an
+    # exchanged product (M A, or Mᵀ) or a wrong one-sided difference at the edges would show
+    rng = np.random.default_rng(70 + seed)
+    w = rng.normal(0.0, [8.0, 8.0, 4.0, 8.0, 8.0, 4.0])
+    m_matrix = np.array([[0.85, 0.1], [-0.05, 0.7]]) + rng.normal(0.0, 0.05, (2, 2))
+    c = np.array([0.05, -0.02])
+    g = np.linspace(0.0, 1.0, 21)
+    lattice = np.stack(np.meshgrid(g, g, indexing="ij"), axis=-1)
+    table = lattice @ m_matrix.T + c
+    a, b = w.reshape(2, 3)[:, :2], w.reshape(2, 3)[:, 2]
+    composed = np.column_stack([a @ m_matrix, a @ c + b]).ravel()
+    exact = rest_points.rest_points(composed, 2)
+    measured = rest_points.rest_points_measured(w, table)
+    assert len(measured) == len(exact) >= 1
+    for got, e in zip(measured, exact):
+        assert np.allclose(got["u"], e["q"], atol=1e-8)
+        assert np.allclose(got["q"], m_matrix @ np.array(e["q"]) + c, atol=1e-8)
+        expected = np.array(e["q"]) * (1 - np.array(e["q"]))
+        eig = np.linalg.eigvals(expected[:, None] * (a @ m_matrix))
+        assert np.allclose(sorted(np.abs(eig)), sorted(np.hypot(*np.array(got["eigenvalues"]).T)), rtol=1e-5,
+                           atol=1e-9)
+
+
+def test_summary_counts_each_theta_once_by_its_rest_points_and_its_start():
+    def theta(label, rhos, motion, speed, final):
+        return {"label": label, "from_reset_motion": motion, "from_reset": speed, "final": final,
+                "rest_points": [{"rho": r, "stable": r < 1} for r in rhos]}
+    thetas = [theta("a", [0.2], 0.0, 0.0, 0.07), theta("b", [0.1, 3.0], 0.5, 0.05, 0.06),  # stable: rests, starts
+              theta("c", [2.0], 0.6, 0.06, 0.05), theta("d", [1.1], 0.0, 0.0, 0.04),  # unstable: starts, rests
+              theta("e", [1.5], 0.3, -0.003, 0.03)]  # unstable, shuffles: starts without crawling
+    out = rest_points.summary(thetas, 0.2)
+    assert (out["stable_rests"], out["stable_starts"], out["unstable_starts"], out["unstable_rests"]) == (1, 1, 2, 1)
+    assert (out["stable_crawls"], out["stable_does_not_crawl"], out["unstable_crawls"],
+            out["unstable_does_not_crawl"]) == (1, 1, 1, 2)
+    assert out["unstable_that_rest"] == [["d", 1.1]] and [x[0] for x in out["unstable_that_do_not_crawl"]] == ["d", "e"]
+    assert [q["with_stable_rest_point"] for q in out["final_quartiles"]] == [0, 0, 1, 1]
+
+
+def test_frozen_falls_and_optimum_files_are_read(tmp_path):
+    import json
+    q0 = np.array([0.3, 0.7])
+    constant = [0.0, 0.0, float(np.log(q0[0] / (1 - q0[0]))), 0.0, 0.0, float(np.log(q0[1] / (1 - q0[1])))]
+    frozen = {"trial": 5, "thetas": [{"held": "theta(100)", "stopped": 2, "stopped_in_window": [1, None, 3],
+                                      "theta": constant + [0.1, 0.0, 0.1]}]}
+    (tmp_path / "frozen.json").write_text(json.dumps(frozen))
+    out = _tool(str(tmp_path / "frozen.json"), "--grid", "11", "--steps", "40", "--count", "20",
+                "--out", str(tmp_path / "f.json"))
+    assert out.returncode == 0, out.stderr
+    (t,) = json.loads((tmp_path / "f.json").read_text())["thetas"]
+    assert t["label"] == "trial 5, theta(100)" and t["stopped"] == "2 of 3"
+    (point,) = t["rest_points"]
+    assert point["stable"] and point["rho"] == pytest.approx(0.0, abs=1e-9) and point["stays"]
+    (tmp_path / "optimum.json").write_text(json.dumps({"best_params": constant}))
+    out = _tool(str(tmp_path / "optimum.json"), "--grid", "11", "--steps", "40", "--count", "20")
+    assert out.returncode == 0 and out.stdout.startswith("optimum: "), out.stderr
+    (tmp_path / "other.json").write_text(json.dumps([1, 2]))
+    out = _tool(str(tmp_path / "other.json"))
+    assert out.returncode == 2 and "neither" in out.stderr and len(out.stderr.strip().splitlines()) == 1
