@@ -28,7 +28,7 @@ it *stays* when its joints move by less than 0.01 of their range per step on ave
 ``--count`` (a shuffle in place moves the joints and not the torso).
 
     python tools/rest_points.py runs/demo [--settle 20] [--kick-steps 5] [--kick-std 0.02] [--steps 300]
-        [--count 200] [--grid 51] [--along E] [--out F.json]
+        [--count 200] [--grid 51] [--along E] [--bias-sweep] [--out F.json]
     python tools/rest_points.py docs/results/falls/frozen/2027-85.json
     python tools/rest_points.py docs/results/crawler_optimum.json
 """
@@ -199,6 +199,27 @@ def rest_speeds(task: str, rows: list[tuple[np.ndarray, np.ndarray | None]], see
     return total / count, motion / count
 
 
+#: The shoulder bias changes tried by ``--bias-sweep``, smallest first.
+BIAS_STEPS = (0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0, 10.0)
+
+
+def bias_sweep(w: np.ndarray, table: np.ndarray) -> dict | None:
+    """The smallest change of the shoulder's bias b₁ (of BIAS_STEPS, towards the middle of the shoulder's
+    range: down where the stable rest points' shoulder target is high, up where it is low) after which no
+    rest point of ``w`` is stable; None if there is none, or none within 10."""
+    stable = [p for p in rest_points_measured(w, table) if p["stable"]]
+    if not stable:
+        return None
+    sign = -1.0 if np.mean([p["u"][0] for p in stable]) > 0.5 else 1.0
+    for step in BIAS_STEPS:
+        changed = np.array(w, dtype=float).copy()
+        changed[2] += sign * step
+        points = rest_points_measured(changed, table)
+        if not any(p["stable"] for p in points):
+            return {"bias_change": sign * step, "w": changed.tolist(), "rho": min(p["rho"] for p in points)}
+    return {"bias_change": None}
+
+
 def summary(thetas: list[dict], control_period: float) -> dict:
     """Counts over the θ's: with a stable rest point or not, against starting from the reset (its joints
     moving by 0.01 or more of their range per step; a shuffle in place counts) or resting, and against
@@ -222,6 +243,15 @@ def summary(thetas: list[dict], control_period: float) -> dict:
                                           for t, x, y in zip(thetas, stable, crawls) if not x and not y],
            "stable_that_start": [[t["label"], rho(t), t["from_reset"]]
                                  for t, x, y in zip(thetas, stable, starts) if x and y]}
+    swept = [(t, c) for t, c in zip(thetas, crawls) if t.get("bias_sweep")]
+    if swept:
+        moved = [(t, c) for t, c in swept if t["bias_sweep"]["bias_change"] is not None]
+        out["bias_sweep"] = {
+            "with_stable_rest_point": len(swept), "not_crawling": sum(1 for _, c in swept if not c),
+            "none_stable_after_the_change": len(moved),
+            "of_those_not_crawling": sum(1 for _, c in moved if not c),
+            "crawl_after": sum(1 for t, c in moved if not c
+                               and t["bias_sweep"]["from_reset"] / control_period >= CRAWLS)}
     if all("final" in t for t in thetas):
         final = np.array([t["final"] for t in thetas])
         edges = np.quantile(final, [0.25, 0.5, 0.75])
@@ -271,6 +301,9 @@ def main(argv=None) -> int:
     parser.add_argument("--along", type=int, default=0, metavar="E",
                         help="a run directory: also whether each trial's θ has a stable rest point at every E-th "
                              "point of its recorded parameter path (curves.npz param_path)")
+    parser.add_argument("--bias-sweep", action="store_true",
+                        help="for each θ with a stable rest point: the smallest change of the shoulder's bias that "
+                             "leaves none stable, and that controller's greedy speed from the reset")
     parser.add_argument("--out", type=Path)
     args = parser.parse_args(argv)
     try:
@@ -324,8 +357,25 @@ def main(argv=None) -> int:
                 for t in range(0, path.shape[1], args.along)]
             print(f"{theta['label']}: stable rest point along training (every {args.along} path points): "
                   + "".join("S" if s else "." for _, s, _ in theta["stable_along_training"]))
+    if args.bias_sweep:
+        for theta in thetas:
+            theta["bias_sweep"] = bias_sweep(theta["w"], table)
+        swept = [t for t in thetas if t["bias_sweep"] and t["bias_sweep"]["bias_change"] is not None]
+        speeds, _ = rest_speeds(task, [(np.array(t["bias_sweep"]["w"]), None) for t in swept], seed, 0, args.steps,
+                                args.count) if swept else ([], [])
+        for theta, v in zip(swept, speeds):
+            theta["bias_sweep"]["from_reset"] = float(v)
+        for theta in thetas:
+            if theta["bias_sweep"]:
+                b = theta["bias_sweep"]
+                after = (f"shoulder bias {b['bias_change']:+g}: ρ {b['rho']:.2f}, "
+                         f"from reset {b['from_reset']:.4f} m/step" if b["bias_change"] is not None
+                         else "no change of the shoulder bias within 10 leaves none stable")
+                print(f"{theta['label']}: from reset {theta['from_reset']:.4f} m/step; {after}")
     counts = summary(thetas, tasks.get(task).control_period)
     print(" ".join(f"{k} {v}" for k, v in counts.items() if isinstance(v, int)))
+    if "bias_sweep" in counts:
+        print("bias sweep: " + " ".join(f"{k} {v}" for k, v in counts["bias_sweep"].items()))
     if args.out is not None:
         command = "python tools/rest_points.py " + " ".join(argv if argv is not None else sys.argv[1:])
         out = {"summary": counts, "command": command,

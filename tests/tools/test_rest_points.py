@@ -195,3 +195,26 @@ def test_frozen_falls_and_optimum_files_are_read(tmp_path):
     (tmp_path / "other.json").write_text(json.dumps([1, 2]))
     out = _tool(str(tmp_path / "other.json"))
     assert out.returncode == 2 and "neither" in out.stderr and len(out.stderr.strip().splitlines()) == 1
+
+
+def test_bias_sweep_lowers_a_saturated_shoulder_until_its_rest_point_is_unstable():
+    # identity servo; shoulder u1 = σ(−12 q1 + b1), elbow constant: J's eigenvalues are −12 q1(1 − q1) and 0,
+    # with q1 solving logit(q1) + 12 q1 = b1. From b1 = 14 (q1 ≈ 0.93, |J| < 1) the first step of the
+    # sweep that makes 12 q1(1 − q1) > 1 is b1 = 13
+    g = np.linspace(0.0, 1.0, 21)
+    identity = np.stack(np.meshgrid(g, g, indexing="ij"), axis=-1)
+    w = np.array([-12.0, 0.0, 14.0, 0.0, 0.0, 0.0])
+
+    def radius(b1):
+        lo, hi = 0.5, 1.0 - 1e-12  # logit(q) + 12 q is increasing in q
+        for _ in range(100):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if np.log(mid / (1 - mid)) + 12 * mid < b1 else (lo, mid)
+        return 12 * lo * (1 - lo)
+
+    assert radius(14.0) < 1 and radius(13.5) < 1 < radius(13.0)
+    result = rest_points.bias_sweep(w, identity)
+    assert result["bias_change"] == -1.0
+    assert result["rho"] == pytest.approx(radius(13.0), rel=1e-6)
+    assert rest_points.bias_sweep(np.array([0.0, 0.0, 8.0, 0.0, 0.0, 0.0]), identity) == {"bias_change": None}
+    assert rest_points.bias_sweep(np.array([-12.0, 0.0, 6.0, 0.0, 0.0, 0.0]), identity) is None  # none stable
