@@ -16,8 +16,10 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def _run(script: str, *args: str) -> None:
+    # 300 s: a few seconds of CPU each, but a starved machine (the heavy tier beside training runs) took
+    # over 60 s of wall time for two of them; the limit is there to turn a hang into a failure
     subprocess.run([sys.executable, str(ROOT / "tools" / script), *args], cwd=ROOT, check=True,
-                   capture_output=True, text=True, timeout=60)
+                   capture_output=True, text=True, timeout=300)
 
 
 @pytest.mark.heavy
