@@ -262,8 +262,9 @@ def summary(thetas: list[dict], control_period: float) -> dict:
     return out
 
 
-def _thetas(path: Path) -> tuple[str, int, list[dict]]:
-    """(task, seed, [{label, w, ...}]) of a run directory, a frozen-falls JSON or a crawler-optimum JSON."""
+def _thetas(path: Path) -> tuple[str, int, list[dict], object]:
+    """(task, seed, [{label, w, ...}], the run or None) of a run directory, a frozen-falls JSON or a
+    crawler-optimum JSON."""
     if not path.exists():
         raise ValueError(f"{path} does not exist")
     if path.is_dir():
@@ -276,16 +277,16 @@ def _thetas(path: Path) -> tuple[str, int, list[dict]]:
         return run.config.task, run.config.seed, [
             {"label": f"trial {k}", "w": p, **({"greedy": float(greedy[k])} if greedy is not None else {}),
              **({"final": float(final[k])} if final is not None else {})}
-            for k, p in enumerate(params)]
+            for k, p in enumerate(params)], run
     data = json.loads(path.read_text())
     if isinstance(data, dict) and "best_params" in data:  # tools/crawler_optimum.py's result
-        return "crawler", 0, [{"label": "optimum", "w": np.asarray(data["best_params"], dtype=float)}]
+        return "crawler", 0, [{"label": "optimum", "w": np.asarray(data["best_params"], dtype=float)}], None
     if not isinstance(data, dict) or "thetas" not in data or "trial" not in data:
         raise ValueError(f"{path} is neither a crawler run directory, a tools/frozen_falls.py result nor a "
                          "tools/crawler_optimum.py result")
     m = 2
     return "crawler", 0, [{"label": f"trial {data['trial']}, {t['held']}", "w": np.asarray(t["theta"][:m * (m + 1)]),
-                           "stopped": f"{t['stopped']} of {len(t['stopped_in_window'])}"} for t in data["thetas"]]
+                           "stopped": f"{t['stopped']} of {len(t['stopped_in_window'])}"} for t in data["thetas"]], None
 
 
 def main(argv=None) -> int:
@@ -313,7 +314,7 @@ def main(argv=None) -> int:
                 and 0 <= args.kick_std < float("inf")):
             raise ValueError("need --grid ≥ 2, --settle ≥ 0, 1 ≤ --count ≤ --steps, --kick-steps ≥ 0 "
                              "and a finite --kick-std ≥ 0")
-        task, seed, thetas = _thetas(args.source)
+        task, seed, thetas, run = _thetas(args.source)
         if args.out is not None and not args.out.parent.is_dir():
             raise ValueError(f"cannot write {args.out}: {args.out.parent} is not a directory")
     except (ValueError, OSError, KeyError, TypeError) as error:
@@ -349,7 +350,6 @@ def main(argv=None) -> int:
               f"(Δq {theta['from_reset_motion']:.3f}){extra}"
               f" | {points}")
     if args.along:
-        run = load_run(args.source)
         path, steps, reward = run.curves["param_path"], run.curves["steps"], run.curves["window_reward"]
         for k, theta in enumerate(thetas):  # [step, stable rest point?, the window's reward while exploring]
             theta["stable_along_training"] = [
