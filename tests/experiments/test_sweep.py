@@ -100,6 +100,16 @@ def _cell_tasks(name_prefix: str = "cell:"):
     return [t for t in list_tasks(limit=1000, raise_on_missing_output=False) if t.name.startswith(name_prefix)]
 
 
+def _cell_tasks_when(holds, wait_s: float = 60.0):
+    """The cell tasks, read until ``holds(tasks)`` or ``wait_s`` passes. Ray's state API hears of a task from
+    the node that ran it, asynchronously (each worker flushes its task events about once a second), so a
+    list read just after the sweep returns may lack the other node's cells."""
+    deadline = time.monotonic() + wait_s
+    while not holds(tasks := _cell_tasks()) and time.monotonic() < deadline:
+        time.sleep(0.5)
+    return tasks
+
+
 # ----------------------------------------------------------------------------- before Ray
 BAD_INPUTS = [
     (["--task", "lqr", "--learner", "ppo", "--steps", "10"], "ppo"),
@@ -231,8 +241,9 @@ def test_sweep_on_two_nodes_equals_one_by_one_runs(cluster, one_by_one, tmp_path
     report = sweep.run_sweep(_spec(), out, retries=0)
     _assert_table_matches(report, one_by_one, out)
     assert report["reused"] == 0 and len(report["ran"]) == 8
-    nodes = {t.node_id for t in _cell_tasks() if t.state == "FINISHED"}
-    assert len(nodes) == 2  # both nodes ran cells
+    finished = [t for t in _cell_tasks_when(lambda ts: sum(t.state == "FINISHED" for t in ts) >= 8)
+                if t.state == "FINISHED"]
+    assert len(finished) == 8 and len({t.node_id for t in finished}) == 2  # both nodes ran cells
     with open(out / sweep.SUMMARY_FILE) as f:
         summary = list(csv.DictReader(f))
     assert len(summary) == 4 and all(row["cells"] == "2" for row in summary)
@@ -290,7 +301,8 @@ def test_a_killed_worker_is_retried_and_the_table_has_the_same_numbers(cluster, 
     out = tmp_path / "sweep"
     report = _sweep_while_killing(cluster, _spec(), out, retries=2)
     _assert_table_matches(report, one_by_one, out)
-    assert any(t.attempt_number >= 1 for t in _cell_tasks())  # the killed cell ran again
+    rerun = lambda ts: any(t.attempt_number >= 1 for t in ts)  # noqa: E731
+    assert rerun(_cell_tasks_when(rerun))  # the killed cell ran again
 
 
 def test_a_cell_killed_past_its_retries_fails_with_the_reason_and_the_others_go_on(cluster, one_by_one, tmp_path):
