@@ -124,6 +124,22 @@ def _bilinear(table: np.ndarray, u: np.ndarray) -> np.ndarray:
             + (1 - fa) * fb * table[a, b + 1] + fa * fb * table[a + 1, b + 1])
 
 
+_LATTICES: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+
+def _lattice(table: np.ndarray, grid: int) -> tuple[np.ndarray, np.ndarray]:
+    """The ``grid``² lattice of [0, 1]² and T on it, kept for the last tables asked for (T does not
+    depend on w, so a search over many w interpolates it once)."""
+    key = (id(table), grid)
+    if key not in _LATTICES or _LATTICES[key][0] is not table:
+        if len(_LATTICES) > 8:
+            _LATTICES.clear()
+        g = np.linspace(0.0, 1.0, grid)
+        lattice = np.stack(np.meshgrid(g, g, indexing="ij"), axis=-1)
+        _LATTICES[key] = (table, lattice, _bilinear(table, lattice))
+    return _LATTICES[key][1:]
+
+
 def rest_points_measured(w: np.ndarray, table: np.ndarray, grid: int = 401) -> list[dict]:
     """Every u* ∈ [0, 1]² with u* = ψ(T(u*), w), T the measured servo map ``table`` (bilinear), each with
     ``u``, ``q`` = T(u*), the eigenvalues of J = diag(u*(1 − u*)) A T'(u*) (T' by central differences of
@@ -135,9 +151,8 @@ def rest_points_measured(w: np.ndarray, table: np.ndarray, grid: int = 401) -> l
     def h(u):
         return _sigma(_bilinear(table, u) @ a.T + b) - u
 
-    g = np.linspace(0.0, 1.0, grid)
-    lattice = np.stack(np.meshgrid(g, g, indexing="ij"), axis=-1)
-    r = np.abs(h(lattice)).max(axis=-1)
+    lattice, mapped = _lattice(table, grid)
+    r = np.abs(_sigma(mapped @ a.T + b) - lattice).max(axis=-1)  # h on the lattice, T there computed once
     padded = np.pad(r, 1, constant_values=np.inf)
     neighbours = np.min([padded[1 + di:1 + di + grid, 1 + dj:1 + dj + grid]
                          for di in (-1, 0, 1) for dj in (-1, 0, 1)], axis=0)
@@ -145,9 +160,12 @@ def rest_points_measured(w: np.ndarray, table: np.ndarray, grid: int = 401) -> l
     for i, j in zip(*np.nonzero((r <= neighbours) & (r < 0.1))):
         u = lattice[i, j].copy()
         for _ in range(50):
+            residual = h(u)
+            if np.abs(residual).max() < 1e-14:  # converged (Newton's further steps move u by rounding only)
+                break
             jac = np.column_stack([(h(u + 1e-7 * e) - h(u - 1e-7 * e)) / 2e-7 for e in np.eye(2)])
             try:
-                u = np.clip(u - np.linalg.solve(jac, h(u)), 0.0, 1.0)
+                u = np.clip(u - np.linalg.solve(jac, residual), 0.0, 1.0)
             except np.linalg.LinAlgError:
                 break
         if np.abs(h(u)).max() > 1e-9 or any(np.abs(u - np.array(p["u"])).max() < 1e-4 for p in points):
