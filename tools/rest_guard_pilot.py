@@ -34,9 +34,9 @@ from npgpe.cli.common import setting  # noqa: E402
 from npgpe.training import Callback, Plan, RunConfig, train_chunk  # noqa: E402
 from tasks.crawler import CONTROL_PERIOD  # noqa: E402
 
-#: Bias changes tried, smallest first (each on either control, either sign).
+#: The changes of one weight tried, smallest first (each on every allowed weight, either sign).
 STEPS = (0.1, 0.2, 0.3, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0, 10.0)
-GRID = 201  # the lattice of rest_points_measured's search: 25 ms per w here, against 50 at 401
+GRID = 201  # the lattice of rest_points_measured's search: about 8 ms per w, a quarter of the points of 401
 
 
 def min_rho(w: np.ndarray, table: np.ndarray) -> float:
@@ -44,11 +44,12 @@ def min_rho(w: np.ndarray, table: np.ndarray) -> float:
     return min((p["rho"] for p in points), default=np.inf)
 
 
-def guard_move(w: np.ndarray, table: np.ndarray, rho_min: float, indices=(2, 5)) -> tuple[np.ndarray | None, float]:
+def guard_move(w: np.ndarray, table: np.ndarray, rho_min: float, indices=(2, 5),
+               now: float | None = None) -> tuple[np.ndarray | None, float]:
     """(Δw, the smallest ρ after it): the smallest change of one weight of ``indices`` (default b₁ and b₂
     in w's layout, row by row: A_i1, A_i2, b_i) after which no rest point has ρ < ρ_min; (zeros, ρ) if
-    none is needed, (None, ρ) if none of STEPS works."""
-    now = min_rho(w, table)
+    none is needed, (None, ρ) if none of STEPS works. ``now``: w's smallest ρ, where the caller has it."""
+    now = min_rho(w, table) if now is None else now
     if now >= rho_min:
         return np.zeros_like(w), now
     for step in STEPS:
@@ -66,7 +67,7 @@ class RestGuard(Callback):
     def __init__(self, table, rho_min: float, trials: int, n_windows: int, active: bool, indices=(2, 5)):
         self.table, self.rho_min, self.active, self.indices = table, rho_min, active, indices
         self.rho = np.full((trials, n_windows), np.nan)  # the smallest ρ of w at each window's end, before the move
-        self.moved = np.zeros((trials, n_windows))  # |Δb| added there
+        self.moved = np.zeros((trials, n_windows))  # |Δw| added there
         self.unguarded = np.zeros((trials, n_windows), dtype=bool)
         self.moves: list[list[dict]] = [[] for _ in range(trials)]  # each move: window, weight index, change
 
@@ -77,8 +78,9 @@ class RestGuard(Callback):
             w = learner.theta[k, :n].copy()
             if not np.all(np.isfinite(w)):
                 continue
-            delta, _ = guard_move(w, self.table, self.rho_min, self.indices) if self.active else (None, None)
             self.rho[k, index] = min_rho(w, self.table)
+            delta, _ = (guard_move(w, self.table, self.rho_min, self.indices, now=self.rho[k, index])
+                        if self.active else (None, None))
             if delta is None:
                 self.unguarded[k, index] = self.active and self.rho[k, index] < self.rho_min
                 continue
@@ -118,7 +120,7 @@ def main(argv=None) -> int:
     result = train_chunk(plan, callbacks=[guard])
     reward = np.asarray(result["window_reward"], dtype=float)
     greedy = np.asarray(result["greedy_average_reward"], dtype=float)
-    final_w = np.asarray(result["final_mean_params"], dtype=float) if "final_mean_params" in result else None
+    final_w = np.asarray(result["final_mean_params"], dtype=float)
     fell = {f["row"]: f for f in falls(reward)}
     rows = []
     for k, trial in enumerate(chosen):
@@ -127,12 +129,10 @@ def main(argv=None) -> int:
                "windows_moved": int((guard.moved[k] > 0).sum()), "bias_moved_total": float(guard.moved[k].sum()),
                "windows_unguarded": int(guard.unguarded[k].sum()), "moves": guard.moves[k],
                "rho_by_window": [None if not np.isfinite(x) else round(float(x), 3) for x in guard.rho[k]],
-               "window_reward": [round(float(x), 5) for x in reward[k]]}
-        if final_w is not None:
-            row["final_min_rho"] = min_rho(final_w[k], table)
+               "window_reward": [round(float(x), 5) for x in reward[k]], "final_min_rho": min_rho(final_w[k], table)}
         rows.append(row)
         print(f"trial {trial}: final {row['final']:.4f}, greedy {row['greedy_m_per_step']:.4f} m/step, "
-              f"fell at {row['fell_at']}, moved in {row['windows_moved']} windows (Σ|Δb| {row['bias_moved_total']:.2f}), "
+              f"fell at {row['fell_at']}, moved in {row['windows_moved']} windows (Σ|Δw| {row['bias_moved_total']:.2f}), "
               f"unguarded {row['windows_unguarded']}", flush=True)
     finals = np.array([r["final"] for r in rows])
     greedy_ms = greedy / CONTROL_PERIOD  # the crawler's default 0.2 s: m/step to m/s
