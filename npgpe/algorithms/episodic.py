@@ -13,7 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from npgpe.algorithms.base import Hparams, number
-from npgpe.algorithms.generational import FixedSpread, Generational, MeanAndStd, horizon_field, init_mean_field
+from npgpe.algorithms.generational import (FixedSpread, Generational, MeanAndStd, horizon_field, init_mean_field,
+                                          nes_population)
 from npgpe.algorithms.registry import register_learner
 
 #: The registered names of this module's methods.
@@ -75,11 +76,6 @@ class FDHparams(Hparams):
     perturbation_std: float = number(0.2, 0.0, low_open=True, doc="std of each entry of Δθ_i")
     step_size: float = number(0.01, 0.0, low_open=True, doc="α: θ ← θ + α g_FD (0.1 diverged on the LQR)")
     init_mean: float = init_mean_field()
-
-
-def _nes_population(n: int) -> int:
-    """λ = 4 + ⌊3 ln n⌋ (Schaul et al. 2011; Glasmachers et al. 2010)."""
-    return 4 + int(math.floor(3.0 * math.log(n)))
 
 
 def nes_utilities(population: int) -> np.ndarray:
@@ -212,7 +208,7 @@ class SNES(MeanAndStd, Generational):
 
     def _lambda(self) -> int:
         return self._positive("population", self.hparams["population"], 2, "4 + ⌊3 ln n⌋") \
-            if self.hparams["population"] else _nes_population(self.n_params)
+            if self.hparams["population"] else nes_population(self.n_params)
 
     def _default_std_rate(self) -> float:
         n = self.n_params

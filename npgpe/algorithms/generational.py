@@ -11,9 +11,17 @@ docs/DESIGN.md ("Episodic methods", "Episodic tasks"). The methods: ``episodic``
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from npgpe.algorithms.base import DivergedError, LearnerBase, number
+
+
+def nes_population(n: int) -> int:
+    """λ = 4 + ⌊3 ln n⌋ (Schaul et al. 2011; Glasmachers et al. 2010): the NES methods' population, and
+    npg-w-episodic's with ``samples`` = 0."""
+    return 4 + int(math.floor(3.0 * math.log(n)))
 
 
 def horizon_field():

@@ -21,7 +21,7 @@ import numpy as np
 from npgpe.algorithms.base import DivergedError, Hparams, diagonal_positions, number, ordered_dot
 from npgpe.algorithms.distributions import (CholeskyGaussian, DiagonalGaussian, flatten_cholesky,
                                             natural_cholesky_gradient, vanilla_cholesky_gradient)
-from npgpe.algorithms.generational import Generational, horizon_field, init_mean_field
+from npgpe.algorithms.generational import Generational, horizon_field, init_mean_field, nes_population
 from npgpe.algorithms.gpomdp import GPOMDP, GPOMDPHparams
 from npgpe.algorithms.lowrank import LowRankGaussian
 from npgpe.algorithms.registry import register_learner
@@ -223,7 +223,8 @@ class EpisodicHparams(Hparams):
     """Episodic NPG(w): one draw per episode (beyond the paper)."""
 
     horizon: int = horizon_field()
-    samples: int = number(1, 1, integer=True, doc="draws ξ_j per update (each held one episode, or H steps)")
+    samples: int = number(1, 0, integer=True, doc="draws ξ_j per update (each held one episode, or H steps); 0: NES's "
+                          "population λ = 4 + ⌊3 ln n⌋ in all (⌈λ/2⌉ pairs with symmetric)")
     symmetric: int = number(0, 0, 1, integer=True, doc="1: each draw is also held as −ξ_j (antithetic pairs)")
     alpha: float = number(0.1, 0.0, low_open=True, doc="α, step size")
     exploration_step: float = number(1.0, 0.0, doc="α_C / α: step of C relative to w's (paper: 1)")
@@ -253,8 +254,17 @@ class NPGWEpisodic(Generational):
     Hparams = EpisodicHparams
     _STATE = Generational._STATE + ("params", "natural", "baseline")
 
+    def _draws(self) -> int:
+        """ξ_j drawn per update: ``samples``, or with 0 the NES population λ = 4 + ⌊3 ln n⌋ (Schaul et al. 2011),
+        halved (rounded up) into pairs when ``symmetric``."""
+        h = self.hparams
+        if h["samples"]:
+            return h["samples"]
+        population = nes_population(self.n_params)
+        return -(-population // 2) if h["symmetric"] else population
+
     def _population_size(self) -> int:
-        return self.hparams["samples"] * (2 if self.hparams["symmetric"] else 1)
+        return self._draws() * (2 if self.hparams["symmetric"] else 1)
 
     def _start(self) -> None:
         K, n, P = self.n_trials, self.n_params, self.population_size
@@ -265,7 +275,7 @@ class NPGWEpisodic(Generational):
 
     def _propose(self, k):
         n, h = self.n_params, self.hparams
-        xi = self.rngs[k].standard_normal((h["samples"], n))
+        xi = self.rngs[k].standard_normal((self._draws(), n))
         if h["symmetric"]:
             xi = np.stack([xi, -xi], axis=1).reshape(-1, n)  # ξ_1, −ξ_1, ξ_2, −ξ_2, ...
         w, chol = self.params[k, :n], np.tile(self.params[k, n:], (len(xi), 1))
@@ -305,5 +315,7 @@ register_learner("npg-w", NPGW, aliases=("npgpe",))
 register_learner("npg-w-diag", NPGWDiagonal)
 register_learner("npg-w-bounded", NPGWBounded)
 register_learner("npg-w-episodic", NPGWEpisodic)
+# the same with antithetic pairs and NES's population (docs/SUITE.md, "Why NPG(w) does not learn the suite")
+register_learner("npg-w-episodic-sym", NPGWEpisodic, defaults={"symmetric": 1, "samples": 0})
 register_learner("npg-w-lowrank", NPGWLowRank)
 register_learner("vpg-w", VPGW)

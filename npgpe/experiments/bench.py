@@ -46,7 +46,7 @@ from npgpe.training import writer_lock
 
 #: Registered learners that are variants built for one study (docs/VARIANTS.md), not a method a user
 #: would pick instead of NPG(w): left out of ``--methods all`` (name them to include them).
-STUDY_VARIANTS = ("npg-w-bounded", "npg-w-episodic", "npg-w-lowrank")
+STUDY_VARIANTS = ("npg-w-bounded", "npg-w-episodic", "npg-w-episodic-sym", "npg-w-lowrank")
 #: The method whose probability of improvement over each other method is reported.
 REFERENCE_METHOD = "npg-w"
 #: The tuning grid and its choice live in npgpe.experiments.tuning (docs/LEADERBOARD.md, "Tuning").

@@ -110,7 +110,7 @@ class Axis:
 def axes(method: str, task: str) -> list[Axis]:
     """The two axes of ``method`` on ``task``; ValueError for a learner without a tuning grid."""
     import tasks as task_registry
-    from npgpe.algorithms.episodic import _nes_population  # λ₀ = 4 + ⌊3 ln n⌋, the learners' own default
+    from npgpe.algorithms.generational import nes_population  # λ₀ = 4 + ⌊3 ln n⌋, the learners' own default
     from npgpe.training import controller_for, default_hparams
 
     defaults = default_hparams(method, task)
@@ -130,7 +130,7 @@ def axes(method: str, task: str) -> list[Axis]:
     key = EXPLORATION[method]
     if key != "population":
         return [step, real(key, STD_FACTORS)]
-    base = defaults[key] or _nes_population(controller_for(task).n_params)
+    base = defaults[key] or nes_population(controller_for(task).n_params)
     return [step, Axis(key, base, 2.0, 2, 16 * base, integer=True)]
 
 

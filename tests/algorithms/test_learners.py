@@ -64,7 +64,7 @@ def test_ordered_dot_adds_in_index_order_row_by_row(shape):
 
 
 def test_registry_aliases_and_defaults():
-    variants = {"npg-w-episodic"}  # Generational, tested in test_npgw_episodic.py
+    variants = {"npg-w-episodic", "npg-w-episodic-sym"}  # Generational, tested in test_npgw_episodic.py
     assert set(NAMES) | {"npgpe"} | set(npgpe.algorithms.EPISODIC_LEARNERS) | variants == set(learner_names())
     assert learner_class("npgpe") is learner_class("npg-w")
     learner = make_learner("npgpe", controller_for("lqr"), generators([0]), task_defaults=tasks.get("lqr").learner_defaults)

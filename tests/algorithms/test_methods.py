@@ -309,3 +309,20 @@ def test_a_pickled_pycma_strategy_has_the_same_bytes_for_the_same_run(name):
         states.append(learner.state_dict())
     assert np.array_equal(states[0]["strategy"], states[1]["strategy"]) and states[0]["strategy"].dtype == np.uint8
     assert os.getcwd().encode() not in states[0]["strategy"].tobytes()  # pycma's logger holds it; removed
+
+
+@pytest.mark.parametrize("name", ["snes", "xnes"])
+def test_nes_mean_step_is_npgpes_natural_gradient_weighted_by_rank_utilities(name):
+    """F_θ⁻¹ ∇_w log N(w̃; w, Σ) = w̃ − w (the w part of eq. (5)'s g), so a NES generation moves the mean by
+    η_μ Σ_j u_(rank j) (w̃_j − w): computed here from the asked candidates and the utilities alone."""
+    learner = make_learner(name, ParameterSpace(4), generators([3]), horizon=1, mean_rate=0.7)
+    fitness_of = np.random.default_rng(5).standard_normal(learner.population_size * 2)
+    for generation in range(2):
+        mean = learner.mean_params[0].copy()
+        asked, fitness = [], fitness_of[generation * learner.population_size:][:learner.population_size]
+        for f in fitness:
+            asked.append(learner.ask()[0])
+            learner.tell(np.array([f]))
+        ranks = np.argsort(np.argsort(-fitness))  # 0 = best
+        expected = mean + 0.7 * (nes_utilities(len(fitness))[ranks][:, None] * (np.array(asked) - mean)).sum(axis=0)
+        np.testing.assert_allclose(learner.mean_params[0], expected, rtol=1e-12, atol=1e-12)

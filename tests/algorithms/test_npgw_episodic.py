@@ -86,3 +86,25 @@ def test_a_generation_on_an_episodic_task_is_scored_by_its_returns():
             learner.tell(np.array([1.0 + episode]))
         learner.end_episodes(np.array([True]))
     assert learner.generations[0] == 1 and not np.array_equal(learner.theta, before)
+
+
+@pytest.mark.parametrize("n, pairs", [(6, 5), (16, 6), (102, 9)])
+def test_the_symmetric_variant_draws_nes_population_in_antithetic_pairs(n, pairs):
+    """npg-w-episodic-sym: samples = 0 draws ⌈λ/2⌉ pairs, λ = 4 + ⌊3 ln n⌋ (n = 6: λ = 9; 16: 12; 102: 17),
+    and every pair mirrors about w."""
+    assert -(-(4 + int(np.floor(3 * np.log(n)))) // 2) == pairs
+    learner = make_learner("npg-w-episodic-sym", ParameterSpace(n), [np.random.default_rng(2)], horizon=1)
+    assert learner.population_size == 2 * pairs
+    w = learner.mean_params[0].copy()
+    asked = []
+    for _ in range(learner.population_size):
+        asked.append(learner.ask()[0])
+        learner.tell(np.array([0.0]))
+    asked = np.array(asked)
+    np.testing.assert_allclose(asked[0::2] + asked[1::2], np.broadcast_to(2 * w, (pairs, n)), atol=1e-12)
+    assert len({tuple(a) for a in asked}) == 2 * pairs
+
+
+def test_samples_zero_without_symmetric_draws_the_whole_nes_population():
+    learner = make_learner("npg-w-episodic", ParameterSpace(16), [np.random.default_rng(2)], samples=0)
+    assert learner.population_size == 12
