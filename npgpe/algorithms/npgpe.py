@@ -252,7 +252,7 @@ class NPGWEpisodic(Generational):
 
     name = "npg-w-episodic"
     Hparams = EpisodicHparams
-    _STATE = Generational._STATE + ("params", "natural", "baseline")
+    _STATE = Generational._STATE + ("params", "draws", "baseline")
 
     def _draws(self) -> int:
         """ξ_j drawn per update: ``samples``, or with 0 the NES population λ = 4 + ⌊3 ln n⌋ (Schaul et al. 2011),
@@ -270,7 +270,7 @@ class NPGWEpisodic(Generational):
         K, n, P = self.n_trials, self.n_params, self.population_size
         start = flatten_cholesky(np.full(n, self.hparams["init_mean"]), self.hparams["init_std"] * np.eye(n))
         self.params = np.tile(start, (K, 1))  # θ = ⟨w, C⟩, C packed row by row
-        self.natural = np.zeros((K, P, start.size))  # g_j of the generation held
+        self.draws = np.zeros((K, P, n))  # ξ_j of the generation held (its g_j are recomputed at the update)
         self.baseline = np.full(K, np.nan)
 
     def _propose(self, k):
@@ -278,20 +278,26 @@ class NPGWEpisodic(Generational):
         xi = self.rngs[k].standard_normal((self._draws(), n))
         if h["symmetric"]:
             xi = np.stack([xi, -xi], axis=1).reshape(-1, n)  # ξ_1, −ξ_1, ξ_2, −ξ_2, ...
-        w, chol = self.params[k, :n], np.tile(self.params[k, n:], (len(xi), 1))
-        natural = np.empty((len(xi), self.params.shape[1]))
-        c_xi, _ = natural_cholesky_gradient(xi, chol, out=natural[:, n:])  # Cᵀξ_j, and eq. (5) into g_j's C part
-        w_tilde = c_xi + w
-        np.subtract(w_tilde, w, out=natural[:, :n])  # g_j's w part: w̃_j − w
-        self.natural[k] = natural
-        return w_tilde
+        self.draws[k] = xi
+        return np.array([self._natural(k, j)[0] for j in range(len(xi))])
+
+    def _natural(self, k, j) -> tuple[np.ndarray, np.ndarray]:
+        """(w̃_j, g_j) of trial k's draw j from θ and ξ_j: w̃_j = Cᵀξ_j + w, g_j = (w̃_j − w, eq. (5)).
+        One draw at a time, so that the state holds the P draws' ξ (P n numbers), not their g (P n(n + 3)/2)."""
+        n = self.n_params
+        w, chol = self.params[k, :n], self.params[k, None, n:]
+        natural = np.empty(self.params.shape[1])
+        c_xi, _ = natural_cholesky_gradient(self.draws[k, j, None], chol, out=natural[None, n:])
+        w_tilde = c_xi[0] + w
+        np.subtract(w_tilde, w, out=natural[:n])
+        return w_tilde, natural
 
     def _update(self, k, fitness):
         h, n = self.hparams, self.n_params
         baseline = self.baseline[k] if np.isfinite(self.baseline[k]) else fitness.mean()
         step = np.zeros(self.params.shape[1])
-        for advantage, g in zip(fitness - baseline, self.natural[k]):  # Σ_j (F_j − b) g_j, summed j = 1, 2, ...
-            step += advantage * g
+        for j, advantage in enumerate(fitness - baseline):  # Σ_j (F_j − b) g_j, summed j = 1, 2, ...
+            step += advantage * self._natural(k, j)[1]
         step /= len(fitness)
         step[:n] *= h["alpha"]
         step[n:] *= h["alpha"] * h["exploration_step"]
