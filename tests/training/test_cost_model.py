@@ -20,10 +20,13 @@ NUMPY, COMPILED = (json.loads((RESULTS / f"cost_ladder_gpomdp_{v}.json").read_te
                    for v in ("numpy", "compiled"))
 #: npg-w-lowrank, timed beside npg-w (whose rows here come after the earlier ones, so they do not count).
 LOWRANK = json.loads((RESULTS / "cost_ladder_lowrank.json").read_text())["rows"]
+#: npg-w-episodic-sym, timed beside npg-w-episodic (whose rows here come last, so they do not count).
+EPISODIC_SYM = json.loads((RESULTS / "cost_ladder_episodic_sym.json").read_text())["rows"]
 
 
 def test_the_model_is_the_ladders_k1_rows():
-    assert cost_model._model() == json.loads(json.dumps(cost_model.model_from_ladder(LADDER + NUMPY + COMPILED + LOWRANK)))
+    assert cost_model._model() == json.loads(json.dumps(cost_model.model_from_ladder(LADDER + NUMPY + COMPILED + LOWRANK
+                                                                                      + EPISODIC_SYM)))
     assert all(r["compiled"] for r in COMPILED if r.get("learner")) and not any(r["compiled"] for r in NUMPY
                                                                                if r.get("learner"))
 
@@ -69,7 +72,7 @@ def test_between_rungs_the_line_is_log_log_and_beyond_them_it_says_so():
 def test_leaving_ant_out_the_line_through_its_neighbours_predicts_it():
     """The check against the ladder: from the other rungs alone, Ant (840) within ×2 in memory and, in
     time, never more than ×3 too low; too high by at most ×3, or ×6 for a learner whose step is
-    overhead at n = 102 and quadratic at 5 916 (npg-w-episodic, and npg-w with the compiled kernels:
+    overhead at n = 102 and quadratic at 5 916 (npg-w-episodic and its -sym form, and npg-w with the compiled kernels:
     the line between them overshoots; docs/RESULTS.md, "The cost ladder"). An interpolation, not an
     extrapolation: every learner measured on both sides, both paths."""
     model = cost_model._model()
@@ -88,8 +91,8 @@ def test_leaving_ant_out_the_line_through_its_neighbours_predicts_it():
                 overshoots.add((path, learner))
             assert abs(math.log(memory / ant[0]["bytes_per_trial"])) < math.log(2), learner
             checked += 1
-    assert checked == 19 and overshoots <= {("numpy", "npg-w-episodic"), ("compiled", "npg-w-episodic"),
-                                            ("compiled", "npg-w")}, overshoots
+    assert checked == 20 and overshoots <= {("numpy", "npg-w-episodic"), ("compiled", "npg-w-episodic"),
+                                            ("compiled", "npg-w-episodic-sym"), ("compiled", "npg-w")}, overshoots
 
 
 def test_list_task_shows_each_learners_predicted_cost(capsys):
