@@ -48,8 +48,9 @@ _QUIET = {"verbose": -9, "verb_log": 0, "verb_disp": 0}
 # to: a checkpoint may name these and nothing else (``plain_state``).
 _STATE_NAMES = {
     "cma.boundary_handler": ("BoundNone", "BoundTransform"),
-    "cma.evolution_strategy": ("CMAEvolutionStrategy", "_CMASolutionDict_functional", "_CMAStopDict",
-                               "_StopTolXStagnation", "_cc_from_c1", "_pass"),
+    # the archive is _CMASolutionDict_functional below a population of 33 and _CMASolutionDict_empty from it on
+    "cma.evolution_strategy": ("CMAEvolutionStrategy", "_CMASolutionDict_functional", "_CMASolutionDict_empty",
+                               "_CMAStopDict", "_StopTolXStagnation", "_cc_from_c1", "_pass"),
     "cma.optimization_tools": ("BestSolution",),
     "cma.options_parameters": ("CMAOptions", "CMAParameters", "is_feasible"),
     "cma.recombination_weights": ("RecombinationWeights",),

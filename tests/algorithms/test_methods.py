@@ -190,6 +190,23 @@ def test_pycma_at_its_tpa_dimension_checkpoints_and_continues_bit_for_bit(name):
     assert learner.strategies[0].sigma == restored.strategies[0].sigma
 
 
+@pytest.mark.parametrize("name", ["cma-es", "sep-cma-es"])
+def test_pycma_with_a_population_of_33_or_more_checkpoints_and_continues_bit_for_bit(name):
+    """From λ = 33 pycma keeps no archive of its solutions (another class holds its place): the
+    Swimmer tuning's λ = 48 cell failed at its first checkpoint before that class was allowed."""
+    n, learner_rngs = 4, generators([2])
+    learner = make_learner(name, ParameterSpace(n), learner_rngs, horizon=1, population=48)
+    assert type(learner.strategies[0].archive).__name__ == "_CMASolutionDict_empty"
+    run_quadratic(learner, np.ones(n), 70)  # mid-generation
+    saved, saved_rngs = learner.state_dict(), copy.deepcopy(learner_rngs)
+    run_quadratic(learner, np.ones(n), 100)
+    restored = make_learner(name, ParameterSpace(n), saved_rngs, horizon=1, population=48)
+    restored.load_state_dict(saved)
+    run_quadratic(restored, np.ones(n), 100)
+    assert np.array_equal(learner.ask(), restored.ask())
+    assert learner.strategies[0].sigma == restored.strategies[0].sigma
+
+
 @pytest.mark.parametrize("name", NAMES)
 def test_a_run_extended_through_its_checkpoint_equals_the_longer_run(tmp_path, name):
     """The runner's checkpoint of the finished 300-step run, continued to 600 steps, gives the bytes
