@@ -20,23 +20,34 @@ NUMPY, COMPILED = (json.loads((RESULTS / f"cost_ladder_gpomdp_{v}.json").read_te
                    for v in ("numpy", "compiled"))
 #: npg-w-lowrank, timed beside npg-w (whose rows here come after the earlier ones, so they do not count).
 LOWRANK = json.loads((RESULTS / "cost_ladder_lowrank.json").read_text())["rows"]
-#: npg-w-episodic-sym, timed beside npg-w-episodic (whose rows here come last, so they do not count).
-EPISODIC_SYM = json.loads((RESULTS / "cost_ladder_episodic_sym.json").read_text())["rows"]
+#: npg-w-episodic-sym timed beside npg-w-episodic, both paths, after npg-w-episodic stored its draws
+#: instead of its natural gradients: these come first, so they replace npg-w-episodic's earlier rows.
+EPISODIC = [json.loads((RESULTS / f"cost_ladder_episodic_{v}.json").read_text())["rows"] for v in ("numpy", "sym")]
+#: In the order the model reads them: the first measurement of a cell wins.
+SOURCES = [*EPISODIC, LADDER, NUMPY, COMPILED, LOWRANK]
 
 
 def test_the_model_is_the_ladders_k1_rows():
-    assert cost_model._model() == json.loads(json.dumps(cost_model.model_from_ladder(LADDER + NUMPY + COMPILED + LOWRANK
-                                                                                      + EPISODIC_SYM)))
-    assert all(r["compiled"] for r in COMPILED if r.get("learner")) and not any(r["compiled"] for r in NUMPY
-                                                                               if r.get("learner"))
+    rows = [r for source in SOURCES for r in source]
+    assert cost_model._model() == json.loads(json.dumps(cost_model.model_from_ladder(rows)))
+    for compiled, source in ((True, COMPILED), (False, NUMPY), (False, EPISODIC[0]), (True, EPISODIC[1])):
+        assert all(r["compiled"] == compiled for r in source if r.get("learner"))
 
 
-def _rungs(rows):
-    return [r for r in rows if r.get("trials") == 1 and "learner_seconds_per_step" in r
-            and r["task"] in ("crawler", "hopper", "ant", "humanoid")]
+def _rungs(compiled: bool):
+    """The K = 1 rows of the measurements the model reads on one path, at four rungs."""
+    seen, out = set(), []
+    for r in (r for source in SOURCES for r in source):
+        if r.get("trials") != 1 or r.get("learner") is None or bool(r.get("compiled")) != compiled:
+            continue
+        if (r["learner"], r["task"]) not in seen:
+            seen.add((r["learner"], r["task"]))
+            if "learner_seconds_per_step" in r and r["task"] in ("crawler", "hopper", "ant", "humanoid"):
+                out.append(r)
+    return out
 
 
-@pytest.mark.parametrize("row", _rungs(COMPILED), ids=lambda r: f"{r['learner']}-{r['task']}")
+@pytest.mark.parametrize("row", _rungs(compiled=True), ids=lambda r: f"{r['learner']}-{r['task']}")
 def test_with_the_compiled_kernels_the_prediction_is_their_measurement(row):
     cost = cost_model.predict(row["learner"], row["n"], compiled=True)
     assert cost.seconds_per_step == pytest.approx(row["learner_seconds_per_step"], rel=1e-12)
@@ -50,7 +61,7 @@ def test_the_learners_the_kernels_do_not_touch_read_the_same_either_way():
     assert faster < cost_model.predict("npg-w", 840, compiled=False).seconds_per_step / 4  # eq. (5) in one pass
 
 
-@pytest.mark.parametrize("row", _rungs(LADDER), ids=lambda r: f"{r['learner']}-{r['task']}")
+@pytest.mark.parametrize("row", _rungs(compiled=False), ids=lambda r: f"{r['learner']}-{r['task']}")
 def test_at_a_rung_the_prediction_is_the_measurement(row):
     cost = cost_model.predict(row["learner"], row["n"], compiled=False)
     assert cost.seconds_per_step == pytest.approx(row["learner_seconds_per_step"], rel=1e-12)
@@ -91,8 +102,9 @@ def test_leaving_ant_out_the_line_through_its_neighbours_predicts_it():
                 overshoots.add((path, learner))
             assert abs(math.log(memory / ant[0]["bytes_per_trial"])) < math.log(2), learner
             checked += 1
-    assert checked == 20 and overshoots <= {("numpy", "npg-w-episodic"), ("compiled", "npg-w-episodic"),
-                                            ("compiled", "npg-w-episodic-sym"), ("compiled", "npg-w")}, overshoots
+    assert checked == 21 and overshoots <= {("numpy", "npg-w-episodic"), ("compiled", "npg-w-episodic"),
+                                            ("numpy", "npg-w-episodic-sym"), ("compiled", "npg-w-episodic-sym"),
+                                            ("compiled", "npg-w")}, overshoots
 
 
 def test_list_task_shows_each_learners_predicted_cost(capsys):
