@@ -229,6 +229,9 @@ class EpisodicHparams(Hparams):
     alpha: float = number(0.1, 0.0, low_open=True, doc="α, step size")
     exploration_step: float = number(1.0, 0.0, doc="α_C / α: step of C relative to w's (paper: 1)")
     baseline_rate: float = number(0.1, 0.0, 1.0, low_open=True, doc="ρ: b ← b + ρ (mean fitness − b)")
+    normalise: int = number(0, 0, 1, integer=True, doc="1: each F_j − b divided by the running RMS √v of F − b "
+                            "(v ← v + ρ (mean_j (F_j − b)² − v)), so that α is free of the return's scale (both "
+                            "registered forms); 0: raw F_j − b")
     init_mean: float = init_mean_field()
     init_std: float = number(0.5, 0.0, low_open=True, doc="σ₀, initial C = σ₀I")
     min_std: float = number(1e-3, 0.0, low_open=True, doc="floor on the diagonal of C")
@@ -242,17 +245,23 @@ class NPGWEpisodic(Generational):
     return (mean reward); with g_j = F_θ⁻¹∇_θ log μ(w̃_j|θ) = (w̃_j − w, eq. (5)) and b a moving
     average of the fitness (the first generation's mean to start),
 
-        θ ← θ + α (1/P) Σ_j (F_j − b) g_j         (C's part scaled by exploration_step; diag C ≥ min_std)
+        v ← v + ρ (mean_j (F_j − b)² − v)         (v starts at the first generation's mean_j (F_j − b)²)
+        θ ← θ + α (1/P) Σ_j ((F_j − b)/√v) g_j    (C's part scaled by exploration_step; diag C ≥ min_std)
         b ← b + ρ (mean_j F_j − b)
 
     i.e. Algorithm 1 with β = 0 and the step taken per episode on its return, not per agent step on
     r_t. With antithetic pairs the w part is (F₊ − F₋) Cᵀξ (b cancels) and the C part
     (F₊ + F₋ − 2b) eq. (5)(ξ), since eq. (5) is even in ξ.
+
+    √v (``normalise``, beyond the paper as the rest) is the scale of the advantages, so α is a step in
+    units of eq. (5) whatever the task's returns: on the raw F_j − b (``normalise=0``) the α that learns
+    differed about a hundredfold between Swimmer and Hopper (docs/SUITE.md), beyond the tuning grid's
+    two decades. v includes the generation it steps on, so |F_j − b|/√v ≤ √(P/ρ); v = 0 takes no step.
     """
 
     name = "npg-w-episodic"
     Hparams = EpisodicHparams
-    _STATE = Generational._STATE + ("params", "draws", "baseline")
+    _STATE = Generational._STATE + ("params", "draws", "baseline", "square")
 
     def _draws(self) -> int:
         """ξ_j drawn per update: ``samples``, or with 0 the NES population λ = 4 + ⌊3 ln n⌋ (Schaul et al. 2011),
@@ -272,6 +281,7 @@ class NPGWEpisodic(Generational):
         self.params = np.tile(start, (K, 1))  # θ = ⟨w, C⟩, C packed row by row
         self.draws = np.zeros((K, P, n))  # ξ_j of the generation held (its g_j are recomputed at the update)
         self.baseline = np.full(K, np.nan)
+        self.square = np.full(K, np.nan)  # v, the running mean of (F − b)²
 
     def _propose(self, k):
         n, h = self.n_params, self.hparams
@@ -295,14 +305,21 @@ class NPGWEpisodic(Generational):
     def _update(self, k, fitness):
         h, n = self.hparams, self.n_params
         baseline = self.baseline[k] if np.isfinite(self.baseline[k]) else fitness.mean()
+        advantages = fitness - baseline
+        mean_square = float(np.mean(advantages ** 2))
+        square = (self.square[k] + h["baseline_rate"] * (mean_square - self.square[k]) if np.isfinite(self.square[k])
+                  else mean_square)  # v ← v + ρ (mean_j (F_j − b)² − v)
+        if h["normalise"]:
+            advantages = advantages / np.sqrt(square) if square > 0 else np.zeros_like(advantages)
         step = np.zeros(self.params.shape[1])
-        for j, advantage in enumerate(fitness - baseline):  # Σ_j (F_j − b) g_j, summed j = 1, 2, ...
+        for j, advantage in enumerate(advantages):  # Σ_j A_j g_j, summed j = 1, 2, ...
             step += advantage * self._natural(k, j)[1]
         step /= len(fitness)
         step[:n] *= h["alpha"]
         step[n:] *= h["alpha"] * h["exploration_step"]
         params = self._floor_exploration((self.params[k] + step)[None])[0]  # diag C ≥ min_std
-        return {"params": params, "baseline": np.array(baseline + h["baseline_rate"] * (fitness.mean() - baseline))}
+        return {"params": params, "baseline": np.array(baseline + h["baseline_rate"] * (fitness.mean() - baseline)),
+                "square": np.array(square)}
 
     def _diagonal_of_factor(self) -> np.ndarray:
         return self.n_params + diagonal_positions(self.n_params)
@@ -320,8 +337,9 @@ class NPGWEpisodic(Generational):
 register_learner("npg-w", NPGW, aliases=("npgpe",))
 register_learner("npg-w-diag", NPGWDiagonal)
 register_learner("npg-w-bounded", NPGWBounded)
-register_learner("npg-w-episodic", NPGWEpisodic)
-# the same with antithetic pairs and NES's population (docs/SUITE.md, "Why NPG(w) does not learn the suite")
-register_learner("npg-w-episodic-sym", NPGWEpisodic, defaults={"symmetric": 1, "samples": 0})
+# both with the advantages normalised (α free of the return's scale); a run stored before that option ran raw
+register_learner("npg-w-episodic", NPGWEpisodic, defaults={"normalise": 1})
+# the same with antithetic pairs and NES's population (docs/SUITE.md, "Why NPG(w) does not learn Swimmer")
+register_learner("npg-w-episodic-sym", NPGWEpisodic, defaults={"symmetric": 1, "samples": 0, "normalise": 1})
 register_learner("npg-w-lowrank", NPGWLowRank)
 register_learner("vpg-w", VPGW)

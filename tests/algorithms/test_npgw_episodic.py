@@ -30,15 +30,18 @@ def fitness(w_tilde):
     return -((w_tilde - np.array([1.0, -2.0, 0.5])) ** 2).sum()
 
 
+@pytest.mark.parametrize("normalise", [0, 1])
 @pytest.mark.parametrize("symmetric", [0, 1])
-def test_two_generations_take_the_natural_gradient_step_on_their_returns(symmetric):
+def test_three_generations_take_the_natural_gradient_step_on_their_returns(symmetric, normalise):
+    """θ ← θ + α (1/P) Σ_j A_j g_j with A_j = F_j − b, or (normalise) (F_j − b)/√v, v the running mean of
+    (F − b)² over the generations, this one included."""
     hp = {"samples": 3, "symmetric": symmetric, "horizon": 1, "alpha": 0.05, "exploration_step": 0.5,
-          "baseline_rate": 0.3, "init_std": 0.7, "init_mean": 0.2}
+          "baseline_rate": 0.3, "init_std": 0.7, "init_mean": 0.2, "normalise": normalise}
     learner = make_learner("npg-w-episodic", ParameterSpace(3), [np.random.default_rng(11)], **hp)
     n, P = 3, learner.population_size
     assert P == 3 * (1 + symmetric)
-    theta, baseline = learner.theta[0].copy(), None
-    for _ in range(2):
+    theta, baseline, squares = learner.theta[0].copy(), None, []
+    for _ in range(3):
         w, chol = unflatten_cholesky(theta, n)
         asked, scores = [], []
         for _ in range(P):
@@ -51,18 +54,38 @@ def test_two_generations_take_the_natural_gradient_step_on_their_returns(symmetr
             pairs = np.array(asked)[0::2] + np.array(asked)[1::2]
             np.testing.assert_allclose(pairs, np.broadcast_to(2 * w, pairs.shape), atol=1e-12)
         baseline = scores.mean() if baseline is None else baseline
+        squares.append(((scores - baseline) ** 2).mean())
+        v = squares[0]
+        for later in squares[1:]:  # v = (1 − ρ) v + ρ · the generation's mean square
+            v = (1 - hp["baseline_rate"]) * v + hp["baseline_rate"] * later
+        scale = np.sqrt(v) if normalise else 1.0
         step_w, step_c = np.zeros(n), np.zeros((n, n))
         for w_tilde, score in zip(asked, scores):
             g_w, g_c = dense_natural_eligibility(w, chol, w_tilde)
-            step_w += (score - baseline) * g_w / P
-            step_c += (score - baseline) * g_c / P
+            step_w += (score - baseline) / scale * g_w / P
+            step_c += (score - baseline) / scale * g_c / P
         new_w, new_chol = w + hp["alpha"] * step_w, chol + hp["alpha"] * hp["exploration_step"] * step_c
         got_w, got_chol = unflatten_cholesky(learner.theta[0], n)
         np.testing.assert_allclose(got_w, new_w, rtol=1e-11, atol=1e-13)
         np.testing.assert_allclose(got_chol, np.triu(new_chol), rtol=1e-11, atol=1e-13)
         baseline = baseline + hp["baseline_rate"] * (scores.mean() - baseline)
         theta = learner.theta[0].copy()
-    assert learner.generations[0] == 2
+    assert learner.generations[0] == 3
+
+
+def test_normalised_the_step_does_not_depend_on_the_returns_scale():
+    """With normalise = 1, fitness × 1000 or × 0.001 gives the same run (up to rounding); raw, × 0.001 a
+    different one (and × 1000 a diverging one)."""
+    def run(factor, normalise):
+        learner = make_learner("npg-w-episodic-sym", ParameterSpace(3), [np.random.default_rng(4)], horizon=1,
+                               alpha=0.1, normalise=normalise)
+        for _ in range(20 * learner.population_size):
+            learner.tell(np.array([factor * fitness(learner.ask()[0])]))
+        return learner.theta[0].copy()
+    reference = run(1.0, 1)
+    for factor in (1000.0, 0.001):
+        np.testing.assert_allclose(run(factor, 1), reference, rtol=1e-9, atol=1e-12)
+    assert not np.allclose(run(0.001, 0), run(1.0, 0), rtol=1e-3)
 
 
 def test_it_climbs_a_quadratic_in_parameter_space():
