@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from npgpe.algorithms import make_learner
+from npgpe.algorithms import DivergedError, make_learner
 from npgpe.algorithms.distributions import unflatten_cholesky
 
 
@@ -73,6 +73,7 @@ def test_three_generations_take_the_natural_gradient_step_on_their_returns(symme
     assert learner.generations[0] == 3
 
 
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")  # the raw run at × 1000 overflows, on purpose
 def test_normalised_the_step_does_not_depend_on_the_returns_scale():
     """With normalise = 1, fitness × 1000 or × 0.001 gives the same run (up to rounding); raw, × 0.001 a
     different one (and × 1000 a diverging one)."""
@@ -86,6 +87,8 @@ def test_normalised_the_step_does_not_depend_on_the_returns_scale():
     for factor in (1000.0, 0.001):
         np.testing.assert_allclose(run(factor, 1), reference, rtol=1e-9, atol=1e-12)
     assert not np.allclose(run(0.001, 0), run(1.0, 0), rtol=1e-3)
+    with pytest.raises(DivergedError):  # raw, the same α on returns 1000 times larger runs away
+        run(1000.0, 0)
 
 
 def test_it_climbs_a_quadratic_in_parameter_space():
