@@ -1,11 +1,13 @@
-"""Every method's tuning corners on a task, checked before hours of tuning are spent there.
+"""Every method's farthest tuning points on a task, checked before hours of tuning are spent there.
 
-The corners are the farthest points the bench's tuning can reach (npgpe.experiments.tuning): each
-axis two extension rounds beyond its 3 × 3 grid, held within its stated bounds. At each corner a short
-run (2 trials) is checkpointed mid-way, extended through its checkpoint and compared with the longer
-run done in one go: the same final parameters, or the corner is reported. A run that diverges (it
-stops, and leaves no checkpoint to extend) is reported as such: the tuning scores it as its worst.
-Exit 1 when a corner fails or its extension differs.
+The tuning (npgpe.experiments.tuning) starts from a 3 × 3 grid, lattice steps k = −1, 0, 1 on each of
+two axes, and each of its ROUNDS extension rounds adds the missing lattice neighbours of the best point,
+one axis at a time. So the farthest it can go along one axis is k = ±(1 + ROUNDS), with the other axis
+on its grid's edge (k = ±1): the eight points checked here, each value held to the last lattice point
+within its axis' stated bounds. At each a short run (2 trials) is checkpointed mid-way, extended through
+its checkpoint and compared with the longer run done in one go: the same final parameters, or the point
+is reported. A run that diverges (it stops, and leaves no checkpoint to extend) is reported as such:
+the tuning scores it as its worst. Exit 1 when a point fails or its extension differs.
 
     python tools/tuning_corners.py --task hopper [--methods all] [--steps 1500]
 """
@@ -22,19 +24,26 @@ import npgpe  # noqa: F401, I001  (before numpy: npgpe._kernels loads the same S
 from npgpe.experiments import sweep, tuning
 from npgpe.experiments.bench import STUDY_VARIANTS, all_methods, parse_methods
 
-ROUNDS_BEYOND = tuning.ROUNDS + 1  # the grid's ±1 and the extension rounds beyond it
+FARTHEST = 1 + tuning.ROUNDS  # the grid's edge, then one lattice step per extension round
+
+
+def _within(axis, k: int):
+    """The lattice value at k, or the last one toward the centre that lies within the axis' bounds."""
+    step = -1 if k > 0 else 1
+    while not axis.contains(axis.at(k)):
+        k += step
+    return axis.at(k)
 
 
 def corners(method: str, task: str) -> list[dict]:
-    """The four corners of ``method``'s two axes on ``task``, each clipped to its axis' bounds."""
-    axes = tuning.axes(method, task)
+    """The eight farthest points the tuning of ``method`` on ``task`` can reach: one axis at k = ±FARTHEST,
+    the other at ±1."""
+    first, second = tuning.axes(method, task)
     points = []
-    for signs in itertools.product((-1, 1), repeat=len(axes)):
-        point = {}
-        for axis, sign in zip(axes, signs):
-            value = axis.at(sign * ROUNDS_BEYOND)
-            point[axis.key] = value if axis.contains(value) else axis.rounded(axis.low if sign < 0 else axis.high)
-        points.append(point)
+    for far, near in ((first, second), (second, first)):
+        for k_far, k_near in itertools.product((-FARTHEST, FARTHEST), (-1, 1)):
+            points.append({first.key: None, second.key: None, far.key: _within(far, k_far),
+                           near.key: _within(near, k_near)})
     return points
 
 
@@ -69,7 +78,7 @@ def main(argv=None) -> int:
             outcome = check(method, args.task, point, args.steps)
             bad += outcome.startswith(("FAILED", "DIFFERS"))
             print(f"{args.task} {method} {point}: {outcome}", flush=True)
-    print(f"{bad} corner(s) failed")
+    print(f"{bad} point(s) failed")
     return 1 if bad else 0
 
 

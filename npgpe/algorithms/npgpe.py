@@ -229,9 +229,10 @@ class EpisodicHparams(Hparams):
     alpha: float = number(0.1, 0.0, low_open=True, doc="α, step size")
     exploration_step: float = number(1.0, 0.0, doc="α_C / α: step of C relative to w's (paper: 1)")
     baseline_rate: float = number(0.1, 0.0, 1.0, low_open=True, doc="ρ: b ← b + ρ (mean fitness − b)")
-    normalise: int = number(0, 0, 1, integer=True, doc="1: each F_j − b divided by the running RMS √v of F − b "
-                            "(v ← v + ρ (mean_j (F_j − b)² − v)), so that α is free of the return's scale (both "
-                            "registered forms); 0: raw F_j − b")
+    normalise_advantages: int = number(0, 0, 1, integer=True, neutral=True,
+                                       doc="1: each F_j − b divided by the running RMS √v of F − b (v ← v + ρ "
+                                           "(mean_j (F_j − b)² − v)), so that α is free of the return's scale "
+                                           "(both registered forms); 0: raw F_j − b, as runs stored before it")
     init_mean: float = init_mean_field()
     init_std: float = number(0.5, 0.0, low_open=True, doc="σ₀, initial C = σ₀I")
     min_std: float = number(1e-3, 0.0, low_open=True, doc="floor on the diagonal of C")
@@ -253,10 +254,11 @@ class NPGWEpisodic(Generational):
     r_t. With antithetic pairs the w part is (F₊ − F₋) Cᵀξ (b cancels) and the C part
     (F₊ + F₋ − 2b) eq. (5)(ξ), since eq. (5) is even in ξ.
 
-    √v (``normalise``, beyond the paper as the rest) is the scale of the advantages, so α is a step in
-    units of eq. (5) whatever the task's returns: on the raw F_j − b (``normalise=0``) the α that learns
+    √v (``normalise_advantages``, beyond the paper as the rest) is the scale of the advantages, so α is a step in
+    units of eq. (5) whatever the task's returns: on the raw F_j − b (``normalise_advantages=0``) the α that learns
     differed about a hundredfold between Swimmer and Hopper (docs/SUITE.md), beyond the tuning grid's
     two decades. v includes the generation it steps on, so |F_j − b|/√v ≤ √(P/ρ); v = 0 takes no step.
+    Raw (``normalise_advantages=0``), v is not kept (it stays NaN): the step is the earlier code's.
     """
 
     name = "npg-w-episodic"
@@ -305,12 +307,13 @@ class NPGWEpisodic(Generational):
     def _update(self, k, fitness):
         h, n = self.hparams, self.n_params
         baseline = self.baseline[k] if np.isfinite(self.baseline[k]) else fitness.mean()
-        advantages = fitness - baseline
-        mean_square = float(np.mean(advantages ** 2))
-        square = (self.square[k] + h["baseline_rate"] * (mean_square - self.square[k]) if np.isfinite(self.square[k])
-                  else mean_square)  # v ← v + ρ (mean_j (F_j − b)² − v)
-        if h["normalise"]:
+        advantages, kept = fitness - baseline, {}
+        if h["normalise_advantages"]:
+            mean_square = float(np.mean(advantages ** 2))
+            square = (self.square[k] + h["baseline_rate"] * (mean_square - self.square[k])
+                      if np.isfinite(self.square[k]) else mean_square)  # v ← v + ρ (mean_j (F_j − b)² − v)
             advantages = advantages / np.sqrt(square) if square > 0 else np.zeros_like(advantages)
+            kept["square"] = np.array(square)
         step = np.zeros(self.params.shape[1])
         for j, advantage in enumerate(advantages):  # Σ_j A_j g_j, summed j = 1, 2, ...
             step += advantage * self._natural(k, j)[1]
@@ -319,7 +322,7 @@ class NPGWEpisodic(Generational):
         step[n:] *= h["alpha"] * h["exploration_step"]
         params = self._floor_exploration((self.params[k] + step)[None])[0]  # diag C ≥ min_std
         return {"params": params, "baseline": np.array(baseline + h["baseline_rate"] * (fitness.mean() - baseline)),
-                "square": np.array(square)}
+                **kept}
 
     def _diagonal_of_factor(self) -> np.ndarray:
         return self.n_params + diagonal_positions(self.n_params)
@@ -338,8 +341,8 @@ register_learner("npg-w", NPGW, aliases=("npgpe",))
 register_learner("npg-w-diag", NPGWDiagonal)
 register_learner("npg-w-bounded", NPGWBounded)
 # both with the advantages normalised (α free of the return's scale); a run stored before that option ran raw
-register_learner("npg-w-episodic", NPGWEpisodic, defaults={"normalise": 1})
+register_learner("npg-w-episodic", NPGWEpisodic, defaults={"normalise_advantages": 1})
 # the same with antithetic pairs and NES's population (docs/SUITE.md, "Why NPG(w) does not learn Swimmer")
-register_learner("npg-w-episodic-sym", NPGWEpisodic, defaults={"symmetric": 1, "samples": 0, "normalise": 1})
+register_learner("npg-w-episodic-sym", NPGWEpisodic, defaults={"symmetric": 1, "samples": 0, "normalise_advantages": 1})
 register_learner("npg-w-lowrank", NPGWLowRank)
 register_learner("vpg-w", VPGW)

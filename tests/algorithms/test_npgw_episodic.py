@@ -36,7 +36,7 @@ def test_three_generations_take_the_natural_gradient_step_on_their_returns(symme
     """θ ← θ + α (1/P) Σ_j A_j g_j with A_j = F_j − b, or (normalise) (F_j − b)/√v, v the running mean of
     (F − b)² over the generations, this one included."""
     hp = {"samples": 3, "symmetric": symmetric, "horizon": 1, "alpha": 0.05, "exploration_step": 0.5,
-          "baseline_rate": 0.3, "init_std": 0.7, "init_mean": 0.2, "normalise": normalise}
+          "baseline_rate": 0.3, "init_std": 0.7, "init_mean": 0.2, "normalise_advantages": normalise}
     learner = make_learner("npg-w-episodic", ParameterSpace(3), [np.random.default_rng(11)], **hp)
     n, P = 3, learner.population_size
     assert P == 3 * (1 + symmetric)
@@ -79,7 +79,7 @@ def test_normalised_the_step_does_not_depend_on_the_returns_scale():
     different one (and × 1000 a diverging one)."""
     def run(factor, normalise):
         learner = make_learner("npg-w-episodic-sym", ParameterSpace(3), [np.random.default_rng(4)], horizon=1,
-                               alpha=0.1, normalise=normalise)
+                               alpha=0.1, normalise_advantages=normalise)
         for _ in range(20 * learner.population_size):
             learner.tell(np.array([factor * fitness(learner.ask()[0])]))
         return learner.theta[0].copy()
@@ -134,3 +134,28 @@ def test_the_symmetric_variant_draws_nes_population_in_antithetic_pairs(n, pairs
 def test_samples_zero_without_symmetric_draws_the_whole_nes_population():
     learner = make_learner("npg-w-episodic", ParameterSpace(16), [np.random.default_rng(2)], samples=0)
     assert learner.population_size == 12
+
+
+@pytest.mark.parametrize("name", ["npg-w-episodic", "npg-w-episodic-sym"])
+def test_a_state_saved_mid_generation_continues_the_same_run(name):
+    """θ, the held draws, b and v (normalised) round-trip through state_dict: the restored learner,
+    with the generator as it was, asks what the original asks; without v the state is refused."""
+    import copy
+
+    def play(learner, steps):
+        for _ in range(steps):
+            learner.tell(np.array([fitness(learner.ask()[0])]))
+
+    rng = np.random.default_rng(8)
+    learner = make_learner(name, ParameterSpace(3), [rng], horizon=2)
+    play(learner, 7 * learner.population_size + 3)  # inside a generation
+    saved, saved_rng = copy.deepcopy(learner.state_dict()), copy.deepcopy(rng)
+    assert np.isfinite(saved["square"]).all()
+    play(learner, 5 * learner.population_size)
+    restored = make_learner(name, ParameterSpace(3), [saved_rng], horizon=2)
+    restored.load_state_dict(saved)
+    play(restored, 5 * restored.population_size)
+    assert np.array_equal(restored.theta, learner.theta) and np.array_equal(restored.ask(), learner.ask())
+    with pytest.raises((KeyError, ValueError), match="square"):
+        make_learner(name, ParameterSpace(3), [saved_rng], horizon=2).load_state_dict(
+            {k: v for k, v in saved.items() if k != "square"})
