@@ -281,11 +281,12 @@ def _ci(value: float, ci: list[float]) -> str:
     return f"{value:.3f} [{ci[0]:.3f}, {ci[1]:.3f}]"
 
 
-def _table(block: dict[str, Any], methods: list[str], levels: tuple[float, float] | None = None) -> list[str]:
-    """Methods by IQM; with ``levels`` (low, optimum) also the IQM in the task's reward (the IQM commutes
-    with the normalisation, an increasing affine map)."""
+def _table(block: dict[str, Any], methods: list[str], levels: tuple[float, float] | None = None,
+           unit: str = "reward per step") -> list[str]:
+    """Methods by IQM; with ``levels`` (low, optimum) also the IQM in the task's own ``unit`` (the IQM
+    commutes with the normalisation, an increasing affine map)."""
     reference = bench.REFERENCE_METHOD
-    raw = " | IQM, reward per step" if levels else ""
+    raw = f" | IQM, {unit}" if levels else ""
     lines = [f"| method | runs | IQM [95% CI] | mean [95% CI] | P({reference} > method) [95% CI] | diverged | "
              f"stuck (< {scoring.STUCK:g}){raw} |", "|---|---|---|---|---|---|---|" + ("---|" if levels else "")]
     order = sorted((m for m in methods if m in block["interval"]), key=lambda m: -block["interval"][m]["iqm"])
@@ -376,7 +377,8 @@ def _score_lines(analysis: dict[str, Any], written: dict[str, Path], doc_dir: Pa
                 lines += [f"Not in the aggregate or the performance profile (not run on every task at this "
                           f"budget): {', '.join(result['partial'])}.", ""]
         for task, block in result["per_task"].items():
-            lines += [f"{task}:", ""] + _table(block, analysis["methods"], analysis["levels"][task]) + [""]
+            unit = "return" if task_registry.get(task).episodic else "reward per step"
+            lines += [f"{task}:", ""] + _table(block, analysis["methods"], analysis["levels"][task], unit) + [""]
         for key in (f"profile {score} {budget}", f"improvement {score} {budget}"):
             if key in written:
                 lines += [f"![{key}]({os.path.relpath(written[key], doc_dir)})", ""]

@@ -612,3 +612,18 @@ def test_a_held_out_bench_on_a_task_the_table_does_not_tune_says_so(local_ray, t
     assert json.loads((out / bench.BENCH_FILE).read_text())["untuned_tasks"] == ["lqr"]
     assert main(["bench", "--report", str(out), "--doc", str(tmp_path / "x.md"), "--reps", "20"]) == 0
     assert "Not tuned: the cells of lqr ran every method's registered defaults" in (tmp_path / "x.md").read_text()
+
+
+@pytest.mark.heavy
+def test_an_episodic_tasks_table_gives_its_iqm_as_a_return(local_ray, bench_dir, tmp_path):
+    """A suite task's score is a return per episode, the crawler's and the LQR's a reward per step: the
+    column of the IQM in the task's own unit says which."""
+    out = tmp_path / "swimmer"
+    assert main(["bench", "--tasks", "swimmer", "--methods", "ars", "--budget", "300", "--seeds", "2", "--quiet",
+                 "--out", str(out)]) == 0
+    text = leaderboard.markdown(leaderboard.analyse([out, bench_dir], reps=20), {}, tmp_path)
+    for block in text.split("\nswimmer:\n")[1:]:
+        assert block.splitlines()[1].endswith("| IQM, return |")
+    for block in text.split("\nlqr:\n")[1:]:
+        assert block.splitlines()[1].endswith("| IQM, reward per step |")
+    assert text.count("\nswimmer:\n") == text.count("\nlqr:\n") == 2  # final and greedy
