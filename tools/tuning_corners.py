@@ -38,12 +38,12 @@ def _within(axis, k: int):
 def corners(method: str, task: str) -> list[dict]:
     """The eight farthest points the tuning of ``method`` on ``task`` can reach: one axis at k = ±FARTHEST,
     the other at ±1."""
-    first, second = tuning.axes(method, task)
+    axes = tuning.axes(method, task)
     points = []
-    for far, near in ((first, second), (second, first)):
+    for far, near in (axes, axes[::-1]):
         for k_far, k_near in itertools.product((-FARTHEST, FARTHEST), (-1, 1)):
-            points.append({first.key: None, second.key: None, far.key: _within(far, k_far),
-                           near.key: _within(near, k_near)})
+            values = {far.key: _within(far, k_far), near.key: _within(near, k_near)}
+            points.append({axis.key: values[axis.key] for axis in axes})  # in the axes' order
     return points
 
 
