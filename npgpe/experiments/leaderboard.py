@@ -105,7 +105,8 @@ def analyse(out: str | os.PathLike, reps: int = 2000) -> dict[str, Any]:
     analysis: dict[str, Any] = {"levels": levels, "methods": methods, "tasks": task_names, "budgets": budgets,
                                 "failed": data["failed"], "split_failed": data.get("split_failed", []),
                                 "not_run": data.get("not_run", []),
-                                "spec": data["spec"], "results": {}, "curves": {}}
+                                "spec": data["spec"], "results": {}, "curves": {},
+                                "cell_walls": [c["wall_seconds"] for c in found.values() if c["wall_seconds"] is not None]}
     for budget in budgets:
         # the tasks run at this budget: one with no cell here neither gets a table nor blocks the aggregate
         budget_tasks = [t for t in task_names if any((t, budget, m) in found for m in methods)]
@@ -324,6 +325,14 @@ def markdown(analysis: dict[str, Any], written: dict[str, Path], doc_dir: Path, 
     return "\n".join(lines)
 
 
+def _wall_words(walls: list[float], own: list[float]) -> str:
+    """The bench's wall time: its invocations that ran to their end (bench.json), and the cells' own (their
+    result.json), which also counts the cells of invocations stopped midway."""
+    ended = (f"wall time of the bench {sum(walls):.0f} s over {len(walls)} invocation(s) that ran to their end"
+             if walls else "no invocation of the bench ran to its end (each was stopped midway and continued)")
+    return ended + (f"; its {len(own)} finished cell(s) ran {sum(own):.0f} s of wall time in all" if own else "")
+
+
 def _bench_lines(analysis: dict[str, Any]) -> list[str]:
     """What ran (tasks, methods, budgets, runs, the split reruns, the greedy score, the wall time), the
     reference levels, and the cells that are not in the tables."""
@@ -334,8 +343,7 @@ def _bench_lines(analysis: dict[str, Any]) -> list[str]:
              f"and task (the trials of one cell, held-out seed {spec['seed']}"
              + (f"; {spec['split_runs']} where a method's runs split, at least {scoring.SPLIT_SHARE:.0%} of them "
                 f"on each side of the stuck line: {', '.join(spec['split']) or 'none'}"
-                if spec.get("split_runs") else "") + f"); {_greedy_words(analysis['tasks'], spec)}; wall time of the bench "
-             f"{sum(walls):.0f} s over {len(walls)} invocation(s).", "",
+                if spec.get("split_runs") else "") + f"); {_greedy_words(analysis['tasks'], spec)}; {_wall_words(walls, analysis['cell_walls'])}.", "",
              "Normalised score = (score − low) / (optimum − low) per task; low = the greedy score of w = 0, "
              "where every learner starts; optimum = the task's reference:", "",
              "| task | low (w = 0) | optimum |", "|---|---|---|"]

@@ -116,7 +116,8 @@ def _read_one(out: str | os.PathLike) -> dict[str, Any]:
                     "diverged": bool(result["diverged"] or result["invalid_physics"]),
                     "why": _why_stopped(result), "hparams": result["hparams"],
                     # the compute axis (result.json since runs measure it; None before)
-                    "cpu_per_step": result.get("cpu_seconds_per_trial_step")}
+                    "cpu_per_step": result.get("cpu_seconds_per_trial_step"),
+                    "wall_seconds": result.get("wall_seconds")}
         except (OSError, ValueError, KeyError, TypeError, AttributeError, RecursionError) as error:
             raise ValueError(f"--report {out}: cannot read {run_dir}: {type(error).__name__}: {error}") from None
         if key not in found:

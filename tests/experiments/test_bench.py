@@ -397,6 +397,10 @@ def test_a_bench_stopped_after_its_first_cell_reports_it_and_names_the_cells_not
     text = doc.read_text()
     assert "**Not run yet**" in text and "lqr/npg-u at 500" in text and "| npg-w | 4 |" in text
     assert "| npg-u |" not in text
+    # no invocation ran to its end, so the wall time is the finished cell's own, read from its result.json
+    own = json.loads(next((out / "cells").glob("*/result.json")).read_text())["wall_seconds"]
+    assert "no invocation of the bench ran to its end" in text and "over 0 invocation" not in text
+    assert f"its 1 finished cell(s) ran {own:.0f} s of wall time in all" in text
     assert main([*ARGV, "--out", str(out)]) == 0
     assert [r["learner"] for r in _rows(out)] == ["npg-w", "npg-u"]
     assert main(["bench", "--report", str(out), "--doc", str(doc), "--reps", "50"]) == 0
