@@ -70,6 +70,8 @@ def main(argv=None) -> int:
     parser.add_argument("--methods", default="all", help="comma-separated, or all (and the study variants)")
     parser.add_argument("--steps", type=int, default=1500, help="steps of the first part (the whole run: twice)")
     args = parser.parse_args(argv)
+    # all: every method and the variants the suite's tuning runs (npg-w-bounded is the crawler's study of C's
+    # growth, docs/RESULTS.md, and no suite tuning names it; --methods npg-w-bounded checks it all the same)
     methods = ([*all_methods(), *(m for m in STUDY_VARIANTS if m != "npg-w-bounded")] if args.methods == "all"
                else parse_methods(args.methods))
     bad = 0
