@@ -39,7 +39,8 @@ import numpy as np
 
 import tasks
 from npgpe.integrations import gymnasium as envs
-from npgpe.training import Run, load_run, write_json
+from npgpe.cli.common import write_out_json
+from npgpe.training import Run, load_run
 
 
 @dataclass
@@ -275,18 +276,14 @@ def main(argv: list[str] | None = None) -> int:
           f"steps x {config.trials} trials): {greedy}; shown {taken} steps{ended} in {len(rollout.frames)} frames "
           f"at {fps:g} fps, {shown_speed:.3f} m/s; {args.out.stat().st_size / 1024:.0f} KiB")
     if args.out_json is not None:
-        try:
-            write_json(args.out_json, {"animation": str(args.out), "run": config.to_json(), "trial": choice.trial,
-                                       "greedy_reward": float(choice.greedy_reward), "reward_unit": spec.reward_unit,
-                                       "greedy_speed_m_per_s": choice.greedy_speed, "steps_shown": taken,
-                                       "episode_ended": bool(rollout.ended), "shown_speed_m_per_s": float(shown_speed),
-                                       "seed": args.seed, "fps": fps,
-                                       "runs_given": [{"run": r.config.to_json(), "greedy_reward_per_trial":
-                                                       [float(g) for g in r.result["greedy_average_reward_per_trial"]]}
-                                                      for r in runs]})
-        except OSError as error:
-            print(f"error: cannot write {args.out_json}: {error.strerror or error}", file=sys.stderr)
-            return 2
+        return write_out_json(args.out_json, {
+            "animation": str(args.out), "run": config.to_json(), "trial": choice.trial,
+            "greedy_reward": float(choice.greedy_reward), "reward_unit": spec.reward_unit,
+            "greedy_speed_m_per_s": choice.greedy_speed, "steps_shown": taken, "episode_ended": bool(rollout.ended),
+            "shown_speed_m_per_s": float(shown_speed), "seed": args.seed, "fps": fps,
+            "runs_given": [{"run": r.config.to_json(),
+                            "greedy_reward_per_trial": [float(g) for g in r.result["greedy_average_reward_per_trial"]]}
+                           for r in runs]})
     return 0
 
 

@@ -16,9 +16,8 @@ import re
 import sys
 from pathlib import Path
 
-from npgpe.cli.common import Parser, UsageError
+from npgpe.cli.common import Parser, UsageError, write_out_json
 from npgpe.experiments.leaderboard import BEGIN
-from npgpe.training.rundir import write_json
 
 ALL = "all tasks"
 _BUDGET = re.compile(r"^### Budget (\d+), (final|greedy) score\s*$")
@@ -123,11 +122,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     print(markdown(changes))
     if args.out_json:
-        try:
-            write_json(args.out_json, {"before": str(args.before), "after": str(args.after), "tables": changes})
-        except OSError as error:
-            print(f"error: cannot write {args.out_json}: {error.strerror or error}", file=sys.stderr)
-            return 2
+        return write_out_json(args.out_json, {"before": str(args.before), "after": str(args.after), "tables": changes})
     return 0
 
 

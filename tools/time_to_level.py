@@ -16,9 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from npgpe.cli.common import Parser, UsageError
+from npgpe.cli.common import Parser, UsageError, write_out_json
 from npgpe.experiments import scoring
-from npgpe.training.rundir import write_json
 
 
 def time_to_level(window_reward: np.ndarray, steps: np.ndarray, cpu_per_step: float | None, low: float,
@@ -35,13 +34,13 @@ def time_to_level(window_reward: np.ndarray, steps: np.ndarray, cpu_per_step: fl
     return out
 
 
-def read(bench: Path, level: float) -> dict[str, dict]:
-    """task → method → budget → the runs' times, from the finished cells of ``bench``."""
-    data = scoring.read_bench(bench)
-    rows = {}
+def read(benches: list[Path], level: float) -> dict[str, dict]:
+    """task → method → budget → the runs' times, from the finished cells of ``benches`` read as one bench."""
+    data = scoring.read_bench(benches)
+    levels = {task: scoring.reference_levels(task) for task in {key[0] for key in data["cells"]}}  # once per task
+    rows: dict[str, dict] = {}
     for (task, budget, method), cell in data["cells"].items():
-        low, optimum = scoring.reference_levels(task)
-        runs = time_to_level(cell["curve"], cell["steps"], cell["cpu_per_step"], low, optimum, level)
+        runs = time_to_level(cell["curve"], cell["steps"], cell["cpu_per_step"], *levels[task], level)
         seconds = [r["cpu_seconds"] for r in runs if r["cpu_seconds"] is not None]
         rows.setdefault(task, {}).setdefault(method, {})[str(budget)] = {
             "runs": runs, "reached": sum(r["step"] is not None for r in runs), "of": len(runs),
@@ -59,14 +58,10 @@ def main(argv: list[str] | None = None) -> int:
         args = parser.parse_args(argv)
         if not np.isfinite(args.level):
             raise UsageError(f"--level must be a finite number, got {args.level}")
-        rows = {}
-        for bench in args.bench:
-            try:
-                for task, methods in read(bench, args.level).items():
-                    for method, budgets in methods.items():
-                        rows.setdefault(task, {}).setdefault(method, {}).update(budgets)
-            except ValueError as error:
-                raise UsageError(str(error)) from None
+        try:
+            rows = read(args.bench, args.level)
+        except ValueError as error:
+            raise UsageError(str(error)) from None
     except UsageError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
@@ -77,11 +72,8 @@ def main(argv: list[str] | None = None) -> int:
                         else f", {row['cpu_seconds_min']:.1f}–{row['cpu_seconds_max']:.1f} CPU s")
                 print(f"{task} {method} {budget}: {row['reached']} of {row['of']} runs reach {args.level:g}{span}")
     if args.out_json:
-        try:
-            write_json(args.out_json, {"level": args.level, "benches": [str(b) for b in args.bench], "cells": rows})
-        except OSError as error:
-            print(f"error: cannot write {args.out_json}: {error.strerror or error}", file=sys.stderr)
-            return 2
+        return write_out_json(args.out_json, {"level": args.level, "benches": [str(b) for b in args.bench],
+                                              "cells": rows})
     return 0
 
 

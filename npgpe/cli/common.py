@@ -39,6 +39,21 @@ def integer_at_least(low: int, what: str):
     return parse
 
 
+def write_out_json(path, payload: dict[str, Any]) -> int:
+    """A tool's ``--out-json``: the payload written atomically, 0; or, where the path cannot be written, the
+    one-line error and status 2 (nothing written before is touched)."""
+    import sys
+
+    from npgpe.training.rundir import write_json
+
+    try:
+        write_json(path, payload)
+    except OSError as error:
+        print(f"error: cannot write {path}: {error.strerror or error}", file=sys.stderr)
+        return 2
+    return 0
+
+
 positive_int = integer_at_least(1, "positive")
 non_negative_int = integer_at_least(0, "non-negative")
 

@@ -106,7 +106,8 @@ def analyse(out: str | os.PathLike, reps: int = 2000) -> dict[str, Any]:
                                 "failed": data["failed"], "split_failed": data.get("split_failed", []),
                                 "not_run": data.get("not_run", []),
                                 "spec": data["spec"], "results": {}, "curves": {},
-                                "cell_walls": [c["wall_seconds"] for c in found.values() if c["wall_seconds"] is not None]}
+                                "cell_walls": [c["wall_seconds"] for c in found.values()
+                                               if c["wall_seconds"] is not None]}
     for budget in budgets:
         # the tasks run at this budget: one with no cell here neither gets a table nor blocks the aggregate
         budget_tasks = [t for t in task_names if any((t, budget, m) in found for m in methods)]
@@ -343,7 +344,8 @@ def _bench_lines(analysis: dict[str, Any]) -> list[str]:
              f"and task (the trials of one cell, held-out seed {spec['seed']}"
              + (f"; {spec['split_runs']} where a method's runs split, at least {scoring.SPLIT_SHARE:.0%} of them "
                 f"on each side of the stuck line: {', '.join(spec['split']) or 'none'}"
-                if spec.get("split_runs") else "") + f"); {_greedy_words(analysis['tasks'], spec)}; {_wall_words(walls, analysis['cell_walls'])}.", "",
+                if spec.get("split_runs") else "") + f"); {_greedy_words(analysis['tasks'], spec)}; "
+             f"{_wall_words(walls, analysis['cell_walls'])}.", "",
              "Normalised score = (score − low) / (optimum − low) per task; low = the greedy score of w = 0, "
              "where every learner starts; optimum = the task's reference:", "",
              "| task | low (w = 0) | optimum |", "|---|---|---|"]
