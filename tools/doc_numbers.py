@@ -241,7 +241,12 @@ def main(argv: list[str] | None = None) -> int:
         print("usage: python tools/doc_numbers.py [--suggest DOC LINE FILE.json]", file=sys.stderr)
         return 2
     sys.path.insert(0, str(ROOT))
-    table = tomllib.loads(REGISTRY.read_text())
+    try:
+        table = tomllib.loads(REGISTRY.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as e:
+        name = REGISTRY.relative_to(ROOT) if REGISTRY.is_relative_to(ROOT) else REGISTRY
+        print(f"error: {name}: {e}", file=sys.stderr)
+        return 2
     problems = check(table=table)
     for problem in problems:
         print(problem)

@@ -31,6 +31,18 @@ def test_the_tool_exits_0_on_the_repository_and_counts_what_it_checked():
     assert "0 problems" in done.stderr
 
 
+def test_a_malformed_registry_is_one_line_and_status_2(tmp_path, monkeypatch, capsys):
+    bad = tmp_path / "quoted.toml"
+    bad.write_text('[[quote]]\ntext = "a line\nbroken"\n')
+    monkeypatch.setattr(doc_numbers, "REGISTRY", bad)
+    assert doc_numbers.main([]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "quoted.toml" in err and "Traceback" not in err
+    monkeypatch.setattr(doc_numbers, "REGISTRY", tmp_path / "missing.toml")
+    assert doc_numbers.main([]) == 2
+    assert "missing.toml" in capsys.readouterr().err
+
+
 def _registry(tmp_path: Path, doc: str, quotes: str, data: dict, complete: bool = True) -> Path:
     (tmp_path / "DOC.md").write_text(doc)
     (tmp_path / "r.json").write_text(json.dumps(data))
