@@ -83,3 +83,10 @@ def test_an_unfinished_measurement_a_missing_folder_and_an_absent_step_are_one_l
     assert falls_curves.main([str(whole), "--at", "2500"]) == 2
     err = capsys.readouterr().err
     assert "2500" in err and len(err.strip().splitlines()) == 1
+
+
+def test_the_committed_fig4_comparison_is_what_its_command_computes_from_the_committed_runs(tmp_path):
+    folders = [ROOT / "docs/results/falls" / f"tuned100k-{name}-4747" for name in ("npg-w", "npg-u", "nac-u")]
+    out = tmp_path / "again.json"
+    assert falls_curves.main([*map(str, folders), "--out-json", str(out)]) == 0
+    assert json.loads(out.read_text()) == json.loads((ROOT / "docs/results/fig4_tuned100k_curves.json").read_text())
