@@ -6,6 +6,14 @@ from __future__ import annotations
 from npgpe.cli.common import UsageError
 
 
+#: The ladder times an episodic method in its horizon form (tools/bench_cost_ladder.py); on a task whose episodes
+#: end sooner than that, its update (once per generation) comes more often per step (docs/SUITE.md).
+HORIZON_NOTE = ("learners with a horizon: timed with each candidate held `horizon` steps and one update per "
+                "generation; on an episodic task a candidate holds one episode, so where episodes are shorter "
+                "than `horizon` the update's share of the cost per step grows by up to horizon / episode length "
+                "(and shrinks where they are longer)")
+
+
 def add_parser(commands) -> None:
     parser = commands.add_parser("list", help="tasks, learners and their hyper-parameters with defaults")
     parser.add_argument("--task", default=None,
@@ -31,6 +39,7 @@ def run(args) -> int:
         if n is not None:
             print(f"  n = {n} controller weights; predicted cost per trial from the cost ladder (one learner step, "
                   f"physics excluded, one core; docs/RESULTS.md)")
+            print(f"  {HORIZON_NOTE}")
         for name in learner_names():
             defaults = " ".join(f"{k}={v}" for k, v in default_hparams(name, task).items())
             cost = "" if n is None else f"[{predict(name, n).describe()}]  "

@@ -114,6 +114,7 @@ def test_list_task_shows_each_learners_predicted_cost(capsys):
     expected = cost_model.predict("npg-w", 840)  # the path this process takes
     assert f"{expected.seconds_per_step * 1e3:.3g} ms/step" in npg_w and f"{expected.bytes_per_trial / 1e6:.3g} MB" in npg_w
     assert "n = 840 controller weights" in out and out.count("ms/step") >= 14
+    assert "horizon / episode length" in out  # what the episodic methods' figures assume
     assert main(["list", "--task", "nope"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "unknown task 'nope'" in err[0]
