@@ -113,21 +113,17 @@ def _agree_child(implementation: str, task: str, k: int, runs: int, steps: int, 
                    implementation)
 
 
-def welch_t(a: list[float], b: list[float]) -> float:
-    """Welch's t of mean(b) − mean(a) (NaN where both samples are constant)."""
-    spread = (statistics.variance(a) / len(a) + statistics.variance(b) / len(b)) ** 0.5
-    return (statistics.mean(b) - statistics.mean(a)) / spread if spread > 0 else float("nan")
-
-
 def agreement_summary(runs: list[dict]) -> dict:
     """Each implementation's mean ± standard error of final and greedy, Welch's t of SBX − SB3, median rates."""
+    from npgpe.experiments.stats import welch_t  # npgpe after torch, as everywhere in this tool
+
     by = {i: [r for r in runs if r["implementation"] == i] for i in IMPLEMENTATIONS}
     summary = {}
     for key in ("final", "greedy"):
         values = {i: [r[key] for r in rows] for i, rows in by.items()}
         summary[key] = {i: {"mean": statistics.mean(v), "se": statistics.stdev(v) / len(v) ** 0.5}
                         for i, v in values.items()}
-        summary[key]["welch_t_sbx_minus_sb3"] = welch_t(values["sb3"], values["sbx"])
+        summary[key]["welch_t_sbx_minus_sb3"] = welch_t(values["sbx"], values["sb3"])
     rates = {i: statistics.median(r["steps_per_second"] for r in rows) for i, rows in by.items()}
     summary["median_steps_per_second"] = {**rates, "sbx_over_sb3": rates["sbx"] / rates["sb3"]}
     return summary

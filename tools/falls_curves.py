@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
-import math
 import sys
 from pathlib import Path
 
@@ -28,6 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from crawler_falls import _chunks, _parts  # noqa: E402
 
 from npgpe.cli.common import write_out_json  # noqa: E402
+from npgpe.experiments import stats  # noqa: E402
 
 
 def read(folder: Path) -> dict:
@@ -46,14 +46,9 @@ def read(folder: Path) -> dict:
             "summary": summary}
 
 
-def mean_se(x) -> tuple[float, float]:
-    x = np.asarray(x, dtype=float)
-    return float(np.mean(x)), float(np.std(x, ddof=1) / math.sqrt(len(x)))
-
-
-def _stats(x) -> dict:
-    mean, se = mean_se(x)
-    return {"mean": mean, "se": se, "median": float(np.median(x))}
+def _stats(x, median: bool = True) -> dict:
+    summary = stats.mean_se(x)
+    return {"mean": summary["mean"], "se": summary["se"], **({"median": float(np.median(x))} if median else {})}
 
 
 def passes_for_good(a: np.ndarray, b: np.ndarray, steps: np.ndarray) -> int | None:
@@ -65,11 +60,6 @@ def passes_for_good(a: np.ndarray, b: np.ndarray, steps: np.ndarray) -> int | No
     return int(steps[below[-1] + 1] if below.size else steps[0])
 
 
-def welch_t(x, y) -> float:
-    (mx, sx), (my, sy) = mean_se(x), mean_se(y)
-    return (mx - my) / math.hypot(sx, sy)
-
-
 def report(measurements: list[dict], at: list[int]) -> dict:
     out = {"learners": {}, "pairs": []}
     for m in measurements:
@@ -79,7 +69,7 @@ def report(measurements: list[dict], at: list[int]) -> dict:
             raise ValueError(f"{m['learner']}: no window ends at step(s) {missing}")
         out["learners"][m["learner"]] = {
             "hparams": m["hparams"], "seed": m["seed"], "trials": int(w.shape[0]),
-            "window_reward_at": {str(h): dict(zip(("mean", "se"), mean_se(w[:, list(steps).index(h)]))) for h in at},
+            "window_reward_at": {str(h): _stats(w[:, list(steps).index(h)], median=False) for h in at},
             "final": _stats(s["final_average_reward"]["per_trial"]),
             "greedy": _stats(s["greedy_reward"]["per_trial"]),
             "falls": len(s["falls"])}
@@ -87,9 +77,9 @@ def report(measurements: list[dict], at: list[int]) -> dict:
         out["pairs"].append({
             "a": a["learner"], "b": b["learner"],
             "passes_for_good_at_step": passes_for_good(a["window_reward"].mean(0), b["window_reward"].mean(0), a["steps"]),
-            "final_welch_t": welch_t(a["summary"]["final_average_reward"]["per_trial"],
+            "final_welch_t": stats.welch_t(a["summary"]["final_average_reward"]["per_trial"],
                                      b["summary"]["final_average_reward"]["per_trial"]),
-            "greedy_welch_t": welch_t(a["summary"]["greedy_reward"]["per_trial"], b["summary"]["greedy_reward"]["per_trial"])})
+            "greedy_welch_t": stats.welch_t(a["summary"]["greedy_reward"]["per_trial"], b["summary"]["greedy_reward"]["per_trial"])})
     return out
 
 
@@ -102,7 +92,7 @@ def figure(measurements: list[dict], path: Path) -> None:
     fig, ax = plt.subplots(figsize=(7, 4))
     for m in measurements:
         w = m["window_reward"]
-        mean, se = w.mean(0), w.std(0, ddof=1) / math.sqrt(w.shape[0])
+        mean, se = w.mean(0), stats.standard_error(w, axis=0)
         hp = ", ".join(f"{k} {v:g}" for k, v in m["hparams"].items())
         ax.plot(m["steps"], mean, label=f"{m['learner']} ({hp})")
         ax.fill_between(m["steps"], mean - se, mean + se, alpha=0.3)

@@ -24,6 +24,14 @@ def mean_se(x) -> dict[str, float | int]:
             "se": float(standard_error(x)) if len(x) > 1 else float("nan"), "n": int(len(x))}
 
 
+def welch_t(a, b) -> float:
+    """Welch's t of mean(a) − mean(b): the difference over √(s_a²/n_a + s_b²/n_b) (NaN where both samples
+    are constant)."""
+    a, b = (np.asarray(x, dtype=float).ravel() for x in (a, b))
+    spread = math.hypot(standard_error(a), standard_error(b))
+    return float((a.mean() - b.mean()) / spread) if spread > 0 else float("nan")
+
+
 def interquartile_mean(x) -> float:
     """IQM of the finite values of ``x``: the mean of what is left after cutting ⌊n/4⌋ values from
     each end of the sorted sample (the 25 % trimmed mean; Agarwal et al., NeurIPS 2021, recommend it

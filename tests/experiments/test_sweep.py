@@ -234,6 +234,18 @@ def test_interquartile_mean_is_the_25_percent_trimmed_mean():
     assert interquartile_mean([1.0, np.nan, 3.0]) == 2.0
 
 
+def test_welch_t_is_scipys_unequal_variance_t():
+    from scipy.stats import ttest_ind
+
+    from npgpe.experiments.stats import welch_t
+
+    rng = np.random.default_rng(4)
+    for na, nb in ((2, 2), (5, 9), (100, 7)):
+        a, b = rng.normal(0.3, 1.0, na), rng.normal(0.0, 3.0, nb)
+        assert welch_t(a, b) == pytest.approx(ttest_ind(a, b, equal_var=False).statistic, rel=1e-12)
+    assert np.isnan(welch_t([1.0, 1.0], [2.0, 2.0]))  # both constant: no spread to scale by
+
+
 # ----------------------------------------------------------------------------- on the cluster
 @pytest.mark.heavy
 def test_sweep_on_two_nodes_equals_one_by_one_runs(cluster, one_by_one, tmp_path):
